@@ -1,0 +1,18 @@
+"""The benchmark: parameterised environments, their parameter spaces and (later) the evaluation protocol.
+
+``import envs`` registers the environments with gymnasium:
+
+* ``BipedalWalkerTerrain-v0`` -- psi = (friction f, pit frequency rho, slope s), 1600 steps per episode.
+"""
+
+import gymnasium as gym
+
+from envs.params import ParamSpace, param_space
+from envs.walker import BipedalWalkerTerrain
+
+ENV_IDS = {"walker": "BipedalWalkerTerrain-v0"}
+
+if "BipedalWalkerTerrain-v0" not in gym.registry:
+    gym.register(id="BipedalWalkerTerrain-v0", entry_point="envs.walker:BipedalWalkerTerrain", max_episode_steps=1600)
+
+__all__ = ["ENV_IDS", "BipedalWalkerTerrain", "ParamSpace", "param_space"]
