@@ -47,17 +47,16 @@ class ParamSpace:
         for j, name in enumerate(self.names):
             v, lo, hi = arr[j], self.valid_low[j], self.valid_high[j]
             if not math.isfinite(v) or not lo <= v <= hi:
-                raise ValueError(f"{self.name} parameter {name}={v!r} is outside its valid range [{lo:g}, {hi:g}]")
+                raise ValueError(f"{self.name} parameter {name}={float(v)!r} is outside its valid range [{lo:g}, {hi:g}]")
         return arr
 
     def validate_in_range(self, psi, *, what: str = "params") -> np.ndarray:
         """As :meth:`validate`, but against the curriculum range [low, high] (e.g. for curriculum bounds)."""
         arr = self.validate(psi, what=what)
         for j, name in enumerate(self.names):
-            if not self.low[j] <= arr[j] <= self.high[j]:
-                raise ValueError(
-                    f"{self.name} {what} {name}={arr[j]!r} is outside the curriculum range [{self.low[j]:g}, {self.high[j]:g}]"
-                )
+            v, lo, hi = float(arr[j]), self.low[j], self.high[j]
+            if not lo <= v <= hi:
+                raise ValueError(f"{self.name} {what} {name}={v!r} is outside the curriculum range [{lo:g}, {hi:g}]")
         return arr
 
 
