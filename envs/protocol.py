@@ -1,0 +1,473 @@
+"""The benchmark protocol (SPEC §3): fixed evaluation sets, the evaluation runner, aggregates and results files.
+
+Every method is evaluated by this code on the same environments, which is what makes the tables comparable:
+
+* **Sets.** ``eval_set(name)`` (E_eval, 10 pairs, used during training for model selection) and ``test_set(name)``
+  (E_test, 500 pairs, used once at the end) are lists of ``(psi, seed)`` pairs: ``psi`` a float64 array drawn
+  from U[low, high) of the paper's curriculum range (``param_space(name).low/high``), ``seed`` a Python int.
+  Both are fixed functions of the env name alone: a NumPy generator seeded from a constant and the name's bytes,
+  so they are the same on every call, machine and process. All 510 episode seeds of one env are distinct, so
+  the two sets share no episode. Smoke tests use a prefix of a set (``test_set(name)[:k]``).
+* **Evaluation.** ``evaluate(act, name, pairs)`` runs the deterministic policy ``act`` once on each pair through
+  a gymnasium vector env and returns one record per episode, in the order of the pairs. Each episode is exactly
+  the one a single ``gym.make(ENV_IDS[name])`` would run after ``reset(seed=seed, options={"params": psi})``
+  (the env id's TimeLimit included): the vector env never autoresets, every sub-env is reset explicitly with
+  its own pair.
+* **Aggregates.** ``aggregate(records, name)``: mean, std and IQM (``iqm``) of the returns and the paper's
+  metrics of that env.
+* **Results.** ``write_results`` / ``read_results``: one ``results.json`` per run (SPEC §3), the only input of
+  the report.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+from envs.params import param_space
+
+__all__ = [
+    "EVAL_SET_SIZE",
+    "TEST_SET_SIZE",
+    "SCHEMA_VERSION",
+    "ResultsError",
+    "eval_set",
+    "test_set",
+    "evaluate",
+    "iqm",
+    "aggregate",
+    "git_commit",
+    "write_results",
+    "read_results",
+]
+
+EVAL_SET_SIZE = 10
+TEST_SET_SIZE = 500
+SCHEMA_VERSION = 1
+
+Pair = tuple[np.ndarray, int]
+
+# Changing this constant (or the drawing code below) changes E_eval/E_test and invalidates every published number.
+_SET_SEED = 20240611
+_MAX_SEED = 2**31  # episode seeds in [0, 2**31): valid for every seeding API
+
+
+# -- E_eval and E_test -------------------------------------------------------------------------------------------
+def _draw_sets(name: str) -> tuple[list[Pair], list[Pair]]:
+    space = param_space(name)  # unknown names raise ValueError here
+    # Python's hash() is salted per process; the name's bytes are not.
+    root = np.random.SeedSequence([_SET_SEED, *name.encode("utf-8")])
+    seed_rng, eval_rng, test_rng = (np.random.default_rng(s) for s in root.spawn(3))
+    total = EVAL_SET_SIZE + TEST_SET_SIZE
+    seeds: list[int] = []
+    seen: set[int] = set()
+    while len(seeds) < total:  # distinct seeds across both sets: no episode is in E_eval and E_test
+        s = int(seed_rng.integers(_MAX_SEED))
+        if s not in seen:
+            seen.add(s)
+            seeds.append(s)
+    sets = []
+    for rng, chosen in ((eval_rng, seeds[:EVAL_SET_SIZE]), (test_rng, seeds[EVAL_SET_SIZE:])):
+        u = rng.random((len(chosen), space.dim))
+        psi = space.low + u * (space.high - space.low)
+        sets.append([(psi[i].copy(), s) for i, s in enumerate(chosen)])
+    return sets[0], sets[1]
+
+
+def eval_set(name: str) -> list[Pair]:
+    """E_eval of ``name``: 10 ``(psi, seed)`` pairs (psi a float64 array of length d, seed an int); a fresh copy."""
+    return _draw_sets(name)[0]
+
+
+def test_set(name: str) -> list[Pair]:
+    """E_test of ``name``: 500 ``(psi, seed)`` pairs (psi a float64 array of length d, seed an int); a fresh copy."""
+    return _draw_sets(name)[1]
+
+
+# pytest would otherwise collect ``test_set`` as a test wherever it is imported into a test module.
+test_set.__test__ = False  # type: ignore[attr-defined]
+
+
+# -- evaluation --------------------------------------------------------------------------------------------------
+def _env_id(name: str) -> str:
+    import envs  # lazily: envs/__init__.py imports this module
+
+    try:
+        return envs.ENV_IDS[name]
+    except KeyError:
+        raise ValueError(f"unknown or unregistered environment {name!r}; registered: {sorted(envs.ENV_IDS)}") from None
+
+
+def _plain(value: Any, where: str = "value") -> Any:
+    """``value`` as plain Python (dict/list/str/int/float/bool/None), for records and JSON."""
+    if isinstance(value, np.generic):  # before the float check: np.float64 subclasses float
+        return value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist(), where)
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v, f"{where}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _plain(dataclasses.asdict(value), where)
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"{where}: cannot convert {type(value).__name__} to JSON")
+
+
+def _env_info(infos: dict, i: int) -> dict:
+    """The info of sub-env ``i`` out of a vector env's batched info dict."""
+    out = {}
+    for key, value in infos.items():
+        if key.startswith("_"):
+            continue
+        if isinstance(value, dict):
+            out[key] = _env_info(value, i)
+        else:
+            mask = infos.get(f"_{key}")  # which sub-envs reported this key
+            if mask is None or mask[i]:
+                out[key] = value[i]
+    return out
+
+
+def evaluate(
+    act: Callable[[Any], Any],
+    name: str,
+    pairs: Iterable[tuple[Any, int]],
+    *,
+    num_envs: int = 4,
+    asynchronous: bool = True,
+    max_steps: int | None = None,
+    progress: bool = False,
+    desc: str = "eval",
+    progress_interval_s: float = 5.0,
+    context: str | None = None,
+) -> list[dict]:
+    """Run the deterministic policy ``act`` once on each ``(psi, seed)`` pair of env ``name``.
+
+    ``act(obs) -> actions`` receives the vector env's batched observation (a dict of arrays with a leading
+    ``num_envs`` axis) and returns actions of shape ``(num_envs, act_dim)`` (numpy or anything ``np.asarray``
+    takes); rows of sub-envs that have no episode left to run are ignored. Actions are clipped to the action
+    space, as in training.
+
+    ``num_envs`` sub-envs (at most ``len(pairs)``) run in an ``AsyncVectorEnv`` (``asynchronous=True``, one
+    process each, ``context`` = multiprocessing start method) or a ``SyncVectorEnv``. ``max_steps`` overrides
+    the env id's time limit (smoke tests only: results are then not comparable). ``progress`` prints
+    ``"{desc} 120/500 ..."`` lines to stderr at most every ``progress_interval_s`` seconds.
+
+    Returns one record per pair, in the order of the pairs, with plain-Python values: ``return``, ``length``,
+    ``terminated``, ``truncated``, ``params`` (psi as given), ``seed`` and every key of the episode's last info
+    except ``params`` (walker: ``failure``, ``pits``, ``pits_encountered``, ``pit_falls``, ``walking_steps``,
+    ``distance``; carracing: ``collisions``, ``obstacles``, ... -- the env's running totals).
+    """
+    space = param_space(name)
+    env_id = _env_id(name)
+    todo = [(space.validate(psi), int(seed)) for psi, seed in pairs]
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1 or None, got {max_steps}")
+    if not todo:
+        return []
+    n = min(num_envs, len(todo))
+    make_kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
+    fns = [lambda: gym.make(env_id, **make_kwargs) for _ in range(n)]
+    # DISABLED autoreset: every episode starts from our own reset with its own seed and psi, never an autoreset.
+    if asynchronous and n > 1:
+        vec = gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.DISABLED, context=context)
+    else:
+        vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.DISABLED)
+    low, high = vec.single_action_space.low, vec.single_action_space.high
+    dtype = vec.single_action_space.dtype
+
+    def check_params(infos: dict, i: int, psi: np.ndarray) -> None:
+        # Cheap guard against a mis-dispatched reset: the env reports the parameters it uses.
+        used = _env_info(infos, i).get("params")
+        if used is not None and not np.allclose(np.asarray(used, np.float64), psi, rtol=1e-6, atol=0.0):
+            raise RuntimeError(f"{env_id} sub-env {i} reset with params {used}, expected {psi}")
+
+    def reset_one(i: int, psi: np.ndarray, seed: int):
+        # One sub-env per call: gymnasium passes the same options to every masked sub-env, but seeds per env.
+        mask = np.zeros(n, dtype=np.bool_)
+        mask[i] = True
+        seeds: list[int | None] = [None] * n
+        seeds[i] = seed
+        obs, infos = vec.reset(seed=seeds, options={"params": psi, "reset_mask": mask})
+        check_params(infos, i, psi)
+        return obs
+
+    records: list[dict | None] = [None] * len(todo)
+    slot = [-1] * n  # index of the pair sub-env i runs, -1 while it idles
+    ret = [0.0] * n
+    length = [0] * n
+    next_pair = done = 0
+    start = last_print = time.monotonic()
+    try:
+        # A masked reset needs every sub-env reset once (SyncVectorEnv batches all last observations): reset all
+        # with the first pair, which sub-env 0 keeps, then give each other sub-env its own pair.
+        psi0, seed0 = todo[0]
+        obs, infos = vec.reset(seed=[seed0] * n, options={"params": psi0})
+        check_params(infos, 0, psi0)
+        slot[0], next_pair = 0, 1
+        for i in range(1, n):
+            obs = reset_one(i, *todo[next_pair])
+            slot[i], next_pair = next_pair, next_pair + 1
+        while done < len(todo):
+            actions = np.asarray(act(obs))
+            if actions.shape != (n, *low.shape):
+                raise ValueError(f"act returned actions of shape {actions.shape}, expected {(n, *low.shape)}")
+            actions = np.clip(actions, low, high).astype(dtype, copy=False)
+            obs, rewards, terminated, truncated, infos = vec.step(actions)
+            done_before = done
+            for i in range(n):
+                if slot[i] >= 0:
+                    ret[i] += float(rewards[i])
+                    length[i] += 1
+                if not (terminated[i] or truncated[i]):
+                    continue
+                if slot[i] >= 0:
+                    k = slot[i]
+                    psi, seed = todo[k]
+                    info = _plain(_env_info(infos, i))
+                    info.pop("params", None)
+                    records[k] = {
+                        "return": ret[i],
+                        "length": length[i],
+                        "terminated": bool(terminated[i]),
+                        "truncated": bool(truncated[i]),
+                        "params": psi.tolist(),
+                        "seed": seed,
+                    }
+                    for key, value in info.items():
+                        records[k].setdefault(key, value)  # metrics, without overriding the fields above
+                    done += 1
+                    ret[i], length[i] = 0.0, 0
+                if next_pair < len(todo):
+                    slot[i], next_pair = next_pair, next_pair + 1
+                    obs = reset_one(i, *todo[slot[i]])
+                else:
+                    # Nothing left for this sub-env, but the vector env steps all of them and a finished episode
+                    # must not be stepped on: give it a valid episode (any pair) and discard the outcome.
+                    slot[i] = -1
+                    obs = reset_one(i, *todo[-1])
+            now = time.monotonic()
+            if progress and done > done_before and (now - last_print >= progress_interval_s or done == len(todo)):
+                last_print = now
+                print(f"{desc} {done}/{len(todo)} ({name}, {now - start:.0f}s)", file=sys.stderr, flush=True)
+    finally:
+        vec.close()
+    return records  # type: ignore[return-value]  # all filled: done == len(todo)
+
+
+# -- aggregates --------------------------------------------------------------------------------------------------
+def iqm(values: Iterable[float]) -> float:
+    """Interquartile mean (rliable; ``scipy.stats.trim_mean(x, 0.25)``): drop int(n/4) values from each end, average."""
+    x = np.sort(np.asarray(list(values), dtype=np.float64).ravel())
+    if x.size == 0:
+        raise ValueError("iqm of an empty sequence")
+    k = int(0.25 * x.size)
+    return float(np.mean(x[k : x.size - k]))
+
+
+def _mean(records: Sequence[Mapping], key: str) -> float:
+    return float(np.mean([float(r[key]) for r in records]))
+
+
+def _walker_metrics(records: Sequence[Mapping]) -> dict:
+    n = len(records)
+    falls = sum(int(r["pit_falls"]) for r in records)
+    encountered = sum(int(r["pits_encountered"]) for r in records)
+    return {
+        "pit_fall_ratio": falls / max(1, encountered),  # per pit met, so pit-free episodes do not dilute it
+        "pit_falls": falls,
+        "pits_encountered": encountered,
+        "slope_failure_ratio": sum(r["failure"] == "slope" for r in records) / n,
+        "slip_failure_ratio": sum(r["failure"] == "slip" for r in records) / n,
+        "walking_steps": _mean(records, "walking_steps"),
+        "distance": _mean(records, "distance"),
+    }
+
+
+def _carracing_metrics(records: Sequence[Mapping]) -> dict:
+    collisions = sum(int(r["collisions"]) for r in records)
+    encountered = sum(int(r["obstacles_encountered"]) for r in records)
+    return {
+        "collisions": collisions / len(records),
+        "collision_ratio": collisions / max(1, encountered),
+        "obstacles_encountered": encountered / len(records),
+        "tiles_visited": _mean(records, "tiles_visited"),
+        # Per episode, then averaged: each track has its own number of tiles.
+        "tiles_visited_fraction": float(np.mean([r["tiles_visited"] / max(1, r["tiles_total"]) for r in records])),
+        "grass_ratio": _mean(records, "grass_ratio"),
+    }
+
+
+_METRICS: dict[str, Callable[[Sequence[Mapping]], dict]] = {"walker": _walker_metrics, "carracing": _carracing_metrics}
+
+
+def aggregate(records: Sequence[Mapping], name: str) -> dict:
+    """Aggregates of episode records of env ``name``: returns (``mean``, ``std`` (population, ddof 0), ``iqm``,
+    ``n``), mean ``length`` and the env's metrics (SPEC §2).
+
+    walker: ``pit_fall_ratio`` (Σ pit_falls / max(1, Σ pits_encountered)), ``slope_failure_ratio`` and
+    ``slip_failure_ratio`` (episodes with that failure / all episodes), mean ``walking_steps`` and ``distance``.
+    carracing: mean ``collisions`` per episode, ``collision_ratio`` (Σ collisions / max(1, Σ obstacles_encountered)),
+    mean ``tiles_visited`` and ``tiles_visited_fraction`` (of each episode's tiles_total), mean ``grass_ratio``.
+    """
+    try:
+        metrics = _METRICS[name]
+    except KeyError:
+        raise ValueError(f"unknown environment {name!r}; expected one of {sorted(_METRICS)}") from None
+    if not records:
+        raise ValueError("aggregate of no episodes")
+    returns = np.array([float(r["return"]) for r in records])
+    return {
+        "mean": float(returns.mean()),
+        "std": float(returns.std()),
+        "iqm": iqm(returns),
+        "n": len(records),
+        "length": _mean(records, "length"),
+        **metrics(records),
+    }
+
+
+# -- results.json ------------------------------------------------------------------------------------------------
+class ResultsError(ValueError):
+    """A results file that cannot be read: malformed, truncated, or missing required keys."""
+
+
+_REQUIRED = (
+    "schema_version",
+    "args",
+    "git_commit",
+    "env",
+    "method",
+    "seed",
+    "train_time_s",
+    "eval_curve",
+    "curriculum_curve",
+    "best_step",
+    "test",
+    "test_episodes",
+)
+
+
+def git_commit(path: str | os.PathLike | None = None) -> str:
+    """The commit checked out in the repository containing ``path`` (default: this project), or ``"unknown"``."""
+    where = Path(path) if path is not None else Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+
+
+def _git_dirty(path: Path) -> bool | None:
+    """Whether tracked files differ from the commit (None outside a repository)."""
+    try:
+        out = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=path, capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return bool(out.stdout.strip()) if out.returncode == 0 else None
+
+
+def write_results(
+    path: str | os.PathLike,
+    *,
+    args: Mapping | Any,
+    env: str,
+    method: str,
+    seed: int,
+    train_time_s: float,
+    eval_curve: Sequence[tuple[int, float, float]],
+    curriculum_curve: Sequence[tuple[int, Mapping]],
+    best_step: int | None,
+    test: Mapping,
+    test_episodes: Sequence[Mapping],
+    commit: str | None = None,
+    extra: Mapping | None = None,
+) -> Path:
+    """Write a run's ``results.json`` atomically (temp file in the same directory, then ``os.replace``).
+
+    ``args``: the run's arguments (a dict or a dataclass such as the tyro ``Args``). ``eval_curve``: ``(step, mean,
+    std)`` of E_eval returns. ``curriculum_curve``: ``(step, {...})`` with the curriculum's bounds or distribution
+    summary. ``test``: :func:`aggregate` of ``test_episodes`` (the records of :func:`evaluate` on E_test).
+    ``commit`` defaults to :func:`git_commit`; ``extra`` is stored as is under ``"extra"``. numpy values become
+    plain Python; NaN/Infinity are written as Python's json writes them (and reads them back).
+    """
+    path = Path(path)
+    repo = Path(__file__).resolve().parent
+    data = {
+        "schema_version": SCHEMA_VERSION,
+        "args": _plain(args, "args"),
+        "git_commit": commit if commit is not None else git_commit(repo),
+        "git_dirty": _git_dirty(repo) if commit is None else None,
+        "env": env,
+        "method": method,
+        "seed": _plain(seed, "seed"),
+        "train_time_s": float(train_time_s),
+        "eval_curve": [[int(s), float(m), float(sd)] for s, m, sd in eval_curve],
+        "curriculum_curve": [[int(s), _plain(summary, "curriculum_curve")] for s, summary in curriculum_curve],
+        "best_step": None if best_step is None else int(best_step),
+        "test": _plain(test, "test"),
+        "test_episodes": _plain(list(test_episodes), "test_episodes"),
+        "extra": _plain(extra, "extra") if extra is not None else {},
+    }
+    text = json.dumps(data, indent=1)  # serialise before touching the file: a failure leaves the old one intact
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_results(path: str | os.PathLike) -> dict:
+    """Read a ``results.json``; raise :class:`ResultsError` naming the file if it is malformed or incomplete.
+
+    Returns the stored dict (JSON types: curves are lists of lists).
+    """
+    path = Path(path)
+    text = path.read_text()
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ResultsError(f"{path}: not valid JSON (truncated or corrupt?): {e}") from None
+    if not isinstance(data, dict):
+        raise ResultsError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    missing = [k for k in _REQUIRED if k not in data]
+    if missing:
+        raise ResultsError(f"{path}: missing required keys {missing}")
+    if data["schema_version"] != SCHEMA_VERSION:
+        raise ResultsError(f"{path}: schema_version {data['schema_version']!r}, this code reads {SCHEMA_VERSION}")
+    if not isinstance(data["test"], dict) or not isinstance(data["test_episodes"], list):
+        raise ResultsError(f"{path}: 'test' must be an object and 'test_episodes' a list")
+    for key, width in (("eval_curve", 3), ("curriculum_curve", 2)):
+        rows = data[key]
+        if not isinstance(rows, list) or any(not isinstance(r, list) or len(r) != width for r in rows):
+            raise ResultsError(f"{path}: {key!r} must be a list of {width}-element lists")
+    if not all(isinstance(r[1], dict) for r in data["curriculum_curve"]):
+        raise ResultsError(f"{path}: 'curriculum_curve' entries must be [step, {{...}}]")
+    return data

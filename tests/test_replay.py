@@ -1,0 +1,70 @@
+"""EpisodeReplay: a vector env rebuilt from its records continues exactly like the original."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs
+
+SAME_STEP = gym.vector.AutoresetMode.SAME_STEP
+
+
+def make(params):
+    def thunk():
+        env = gym.make("BipedalWalkerTerrain-v0", max_episode_steps=120, params=params)
+        return envs.EpisodeReplay(gym.wrappers.RecordEpisodeStatistics(env))
+
+    return thunk
+
+
+def vec_env(async_=False):
+    fns = [make((2.2, 0.2, 0.005)), make((2.9, 0.1, 0.0))]
+    cls = gym.vector.AsyncVectorEnv if async_ else gym.vector.SyncVectorEnv
+    return cls(fns, autoreset_mode=SAME_STEP)
+
+
+def run(vec, actions):
+    out = []
+    for a in actions:
+        obs, r, term, trunc, info = vec.step(a)
+        out.append((obs["state"].copy(), r.copy(), term.copy(), trunc.copy()))
+        if "episode" in info:
+            out.append(("episode", info["episode"]["r"].copy(), info["_episode"].copy()))
+    return out
+
+
+@pytest.mark.parametrize("async_", [False, True])
+def test_rebuilt_vector_env_continues_identically(async_):
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(500, 2, 4)).astype(np.float32)
+    original = vec_env(async_)
+    original.reset(seed=3)
+    run(original, actions[:250])  # several autoresets (120-step limit) and an unfinished episode in each env
+    records = original.get_attr("record")
+    assert all(0 < len(r["actions"]) < 120 for r in records)
+    expected = run(original, actions[250:])
+
+    rebuilt = vec_env(async_)
+    rebuilt.reset(seed=99)  # anything: the records override it
+    for i, record in enumerate(records):
+        mask = np.arange(2) == i
+        obs, _ = rebuilt.reset(options={"reset_mask": mask, "replay": record})
+    got = run(rebuilt, actions[250:])
+    assert len(got) == len(expected)
+    for g, e in zip(got, expected, strict=True):
+        for a, b in zip(g, e, strict=True):
+            np.testing.assert_array_equal(a, b)
+    original.close()
+    rebuilt.close()
+
+
+def test_record_of_another_episode_is_rejected():
+    env = make((2.5, 0.0, 0.0))()
+    env.reset(seed=0)
+    for _ in range(100):
+        env.step(np.zeros(4, np.float32))
+    record = env.record
+    record["actions"] = record["actions"] * 3  # longer than the 120-step limit allows
+    with pytest.raises(ValueError, match="ended at replayed step"):
+        env.reset(options={"replay": record})
+    with pytest.raises(ValueError, match="not an EpisodeReplay record"):
+        env.reset(options={"replay": {"seed": 1}})
