@@ -1,0 +1,235 @@
+"""reparam_ppo_walker.py: the curriculum math, end-to-end smoke runs, determinism, resume and bad input."""
+
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import envs
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "reparam_ppo_walker.py"
+SMOKE = ["--total-timesteps", "2000", "--eval-freq", "1000", "--eval-episodes", "2", "--test-episodes", "2"]
+SMOKE += ["--max-episode-steps", "200", "--eval-envs", "2"]
+
+
+def load_script(path=SCRIPT):
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def rp():
+    return load_script()
+
+
+ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy", "OMP_NUM_THREADS": "1"}  # equal thread counts: equal float sums
+
+
+def run(args, runs_dir, name, check=True, **kwargs):
+    cmd = [sys.executable, str(SCRIPT), *args, "--runs-dir", str(runs_dir), "--run-name", name]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=300, **kwargs)
+    if check:
+        assert out.returncode == 0, out.stderr[-3000:]
+    return out
+
+
+# -- curriculum math ------------------------------------------------------------------------------------------
+def toy_value(a, b):
+    """V(x, psi) = sum_j a_j psi_j^2 + x . b, whose gradient in psi is 2 a psi."""
+    return lambda x, psi: ((a * psi**2).sum(1) + x @ b).unsqueeze(1)
+
+
+def test_dpsi_i_dpsi_t_is_z(rp):
+    psi_min, psi_t = torch.tensor([2.0, 0.0, 0.0]), torch.tensor([2.1, 0.02, 0.001], requires_grad=True)
+    z = torch.rand(5, 3, generator=torch.Generator().manual_seed(0))
+    psi_i = psi_min + z * (psi_t - psi_min)
+    for i in range(5):
+        for j in range(3):
+            (grad,) = torch.autograd.grad(psi_i[i, j], psi_t, retain_graph=True)
+            expected = torch.zeros(3)
+            expected[j] = z[i, j]
+            torch.testing.assert_close(grad, expected)
+
+
+@pytest.mark.parametrize("beta", [0.0, 1.0])
+def test_gradient_matches_the_papers_closed_form(rp, beta):
+    gen = torch.Generator().manual_seed(1)
+    n, d = 200, 3
+    a, b = torch.tensor([0.5, -3.0, 7.0], dtype=torch.float64), torch.randn(4, generator=gen, dtype=torch.float64)
+    x = torch.randn(n, 4, generator=gen, dtype=torch.float64)
+    z = torch.rand(n, d, generator=gen, dtype=torch.float64)
+    psi_min = torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64)
+    psi_t = torch.tensor([2.3, 0.05, 0.004], dtype=torch.float64)
+    psi_prev = torch.tensor([2.2, 0.04, 0.002], dtype=torch.float64)
+    L, g = rp.reparam_gradient(toy_value(a, b), x, z, psi_t, psi_prev, psi_min, beta)
+    psi_i = psi_min + z * (psi_t - psi_min)
+    psi_i_prev = psi_min + z * (psi_prev - psi_min)
+    # Appendix: dL/dpsi_t[j] = 1/n sum_i (dV/dpsi_i[j] - 2 beta (psi_i[j] - psi_i_prev[j])) z_i[j]
+    closed = ((2 * a * psi_i - 2 * beta * (psi_i - psi_i_prev)) * z).mean(0)
+    torch.testing.assert_close(g, closed)
+    value = (a * psi_i**2).sum(1) + x @ b
+    torch.testing.assert_close(L, (value - beta * ((psi_i - psi_i_prev) ** 2).sum(1)).mean())
+
+
+def test_beta_term_vanishes_at_the_first_update(rp):
+    a, b = torch.tensor([1.0, 2.0, 3.0]), torch.zeros(2)
+    x, z = torch.zeros(10, 2), torch.rand(10, 3)
+    psi_min, psi_t = torch.tensor([2.0, 0.0, 0.0]), torch.tensor([2.1, 0.02, 0.001])
+    _, g0 = rp.reparam_gradient(toy_value(a, b), x, z, psi_t, psi_t, psi_min, 0.0)
+    _, g1 = rp.reparam_gradient(toy_value(a, b), x, z, psi_t, psi_t, psi_min, 5.0)
+    torch.testing.assert_close(g0, g1)
+
+
+def test_unidirectional_rule(rp):
+    psi_min, psi_max = np.array([2.0, 0.0, 0.0]), np.array([3.0, 0.2, 0.01])
+    psi_t = np.array([2.5, 0.05, 0.004])
+    lr, alpha = np.array([4e-4, 8e-4, 2e-4]), 1.5
+    g = np.array([-10.0, 3.0, -0.5])
+    new = rp.bound_step(psi_t, g, lr, alpha, psi_min, psi_max, bidirectional=False)
+    eta = (psi_t - psi_min) / (psi_max - psi_min)
+    np.testing.assert_allclose(new[[0, 2]], psi_t[[0, 2]] + lr[[0, 2]] / alpha * eta[[0, 2]] * np.abs(g[[0, 2]]))
+    assert new[1] == psi_t[1]  # g >= 0: unchanged
+    assert rp.bound_step(psi_t, np.zeros(3), lr, alpha, psi_min, psi_max, False).tolist() == psi_t.tolist()
+
+
+def test_bidirectional_may_lower_and_bounds_are_clipped(rp):
+    psi_min, psi_max = np.array([2.0, 0.0, 0.0]), np.array([3.0, 0.2, 0.01])
+    psi_t = np.array([2.5, 0.05, 0.0099])
+    lr = np.array([4e-4, 8e-4, 2e-4])
+    new = rp.bound_step(psi_t, np.array([10.0, 3.0, -1e6]), lr, 1.0, psi_min, psi_max, bidirectional=True)
+    assert new[0] < psi_t[0] and new[1] < psi_t[1]
+    assert new[2] == psi_max[2]  # a huge step is clipped at psi_max
+    huge_up = rp.bound_step(psi_t, np.array([1e9, 1e9, 0.0]), lr, 1.0, psi_min, psi_max, bidirectional=True)
+    np.testing.assert_array_equal(huge_up[:2], psi_min[:2])  # and at psi_min
+
+
+def test_curriculum_update_only_moves_psi_t(rp):
+    args = rp.Args(seed=0)
+    agent = rp.Agent(24, 3, 4)
+    before = [p.detach().clone() for p in agent.parameters()]
+    cur = rp.Curriculum(args)
+    b_x = torch.randn(1000, 24)
+    log = cur.update(agent, b_x, None, iteration=1, num_iterations=1000)
+    assert all(torch.equal(p, q) for p, q in zip(before, agent.parameters()))
+    assert all(p.grad is None for p in agent.parameters())
+    assert log["alpha_t"] == pytest.approx(1.001)
+    sp = envs.param_space("walker")
+    assert np.all(cur.psi_t >= sp.init_bound) and np.all(cur.psi_t <= sp.high)
+    np.testing.assert_array_equal(cur.psi_prev, sp.init_bound)
+    samples = cur.sample(1000)
+    assert np.all(samples >= sp.low) and np.all(samples <= cur.psi_t)
+
+
+def test_curriculum_state_round_trip(rp):
+    cur = rp.Curriculum(rp.Args(seed=3))
+    cur.update(rp.Agent(24, 3, 4), torch.randn(1000, 24), None, 1, 10)
+    other = rp.Curriculum(rp.Args(seed=99))
+    other.load_state_dict(cur.state_dict())
+    np.testing.assert_array_equal(other.sample(5), cur.sample(5))
+    np.testing.assert_array_equal(other.psi_t, cur.psi_t)
+
+
+def test_agent_value_is_differentiable_in_psi(rp):
+    agent = rp.Agent(24, 3, 4)
+    x, psi = torch.randn(8, 24), torch.tensor([[2.5, 0.1, 0.005]] * 8, requires_grad=True)
+    action, logprob, entropy, value = agent.get_action_and_value(x, psi)
+    assert action.shape == (8, 4) and logprob.shape == (8,) and entropy.shape == (8,) and value.shape == (8, 1)
+    (g,) = torch.autograd.grad(agent.get_value(x, psi).sum(), psi)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+# -- end to end -----------------------------------------------------------------------------------------------
+def check_run(run_dir, method):
+    results = envs.read_results(run_dir / "results.json")
+    assert results["method"] == method and results["env"] == "walker"
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    assert (run_dir / "last.pt").exists() and (run_dir / "best.pt").exists()
+    assert [s for s, _, _ in results["eval_curve"]] == [1000, 2000]
+    assert results["test"]["n"] == 2 and len(results["test_episodes"]) == 2
+    sp = envs.param_space("walker")
+    for _, summary in results["curriculum_curve"]:
+        upper = np.array([summary[f"upper_{n}"] for n in sp.names])
+        assert np.all(upper >= sp.low) and np.all(upper <= sp.high)
+    return results
+
+
+@pytest.mark.parametrize(
+    "extra, method",
+    [([], "reparam"), (["--beta", "1.0"], "reparam-m"), (["--bidirectional", "--async-envs"], "reparam-a")],
+)
+def test_smoke(tmp_path, extra, method):
+    run([*SMOKE, *extra], tmp_path, "run")
+    results = check_run(tmp_path / "run", method)
+    assert results["args"]["beta"] == (1.0 if "--beta" in extra else 0.0)
+
+
+def test_same_seed_same_result(tmp_path):
+    run(SMOKE, tmp_path, "a")
+    run(SMOKE, tmp_path, "b")
+    a, b = (envs.read_results(tmp_path / name / "results.json") for name in ("a", "b"))
+    assert a["curriculum_curve"] == b["curriculum_curve"]
+    assert a["eval_curve"] == b["eval_curve"]
+    assert a["test_episodes"] == b["test_episodes"]
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path):
+    args = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1"]
+    run(args, tmp_path, "whole")
+    cmd = [sys.executable, str(SCRIPT), *args, "--runs-dir", str(tmp_path), "--run-name", "killed"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = tmp_path / "killed" / "last.pt"
+    deadline = time.time() + 120
+    while not last.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert last.exists() and not (tmp_path / "killed" / "results.json").exists()
+    out = run(["--resume", str(last), "--total-timesteps", "4000"], tmp_path, "ignored-on-resume")
+    assert "resumed" in out.stdout
+    whole = envs.read_results(tmp_path / "whole" / "results.json")
+    resumed = envs.read_results(tmp_path / "killed" / "results.json")
+    assert resumed["curriculum_curve"] == whole["curriculum_curve"]
+    assert resumed["eval_curve"] == whole["eval_curve"]
+    assert resumed["test_episodes"] == whole["test_episodes"]
+    assert resumed["curriculum_curve"][-1][0] == 4000
+
+
+@pytest.mark.parametrize(
+    "bad, needle",
+    [
+        (["--num-envs", "0"], "--num-envs must be > 0, got 0"),
+        (["--num-minibatches", "2000"], "--num-minibatches must be <= the batch size 1000, got 2000"),
+        (["--curriculum-lr-ratio", "1", "2"], "--curriculum-lr-ratio needs 3"),
+        (["--init-bound", "2.5", "0.5", "0.0"], "rho=0.5 is outside the curriculum range [0, 0.2]"),
+        (["--beta", "-1"], "--beta must be >= 0"),
+    ],
+)
+def test_bad_cli_input_is_one_clear_line(tmp_path, bad, needle):
+    out = run([*SMOKE, *bad], tmp_path, "bad", check=False)
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and needle in out.stderr
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    bad = tmp_path / "last.pt"
+    bad.write_bytes(b"not a checkpoint")
+    out = run(["--resume", str(bad)], tmp_path, "bad", check=False)
+    assert out.returncode == 2 and f"cannot read checkpoint {bad}" in out.stderr
+    assert out.stderr.strip().count("\n") == 0
+
+
+def test_results_json_is_plain_json(tmp_path):
+    run(SMOKE, tmp_path, "run")
+    data = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert data["best_step"] in (1000, 2000) and data["train_time_s"] > 0
