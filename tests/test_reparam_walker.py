@@ -44,6 +44,11 @@ def run(args, runs_dir, name, check=True, **kwargs):
     return out
 
 
+def walker_agent(rp):
+    env = envs.BipedalWalkerTerrain()
+    return rp.Agent(env.observation_space, env.action_space)
+
+
 # -- curriculum math ------------------------------------------------------------------------------------------
 def toy_value(a, b):
     """V(x, psi) = sum_j a_j psi_j^2 + x . b, whose gradient in psi is 2 a psi."""
@@ -116,7 +121,7 @@ def test_bidirectional_may_lower_and_bounds_are_clipped(rp):
 
 def test_curriculum_update_only_moves_psi_t(rp):
     args = rp.Args(seed=0)
-    agent = rp.Agent(24, 3, 4)
+    agent = walker_agent(rp)
     before = [p.detach().clone() for p in agent.parameters()]
     cur = rp.Curriculum(args)
     b_x = torch.randn(1000, 24)
@@ -133,7 +138,7 @@ def test_curriculum_update_only_moves_psi_t(rp):
 
 def test_curriculum_state_round_trip(rp):
     cur = rp.Curriculum(rp.Args(seed=3))
-    cur.update(rp.Agent(24, 3, 4), torch.randn(1000, 24), None, 1, 10)
+    cur.update(walker_agent(rp), torch.randn(1000, 24), None, 1, 10)
     other = rp.Curriculum(rp.Args(seed=99))
     other.load_state_dict(cur.state_dict())
     np.testing.assert_array_equal(other.sample(5), cur.sample(5))
@@ -141,7 +146,7 @@ def test_curriculum_state_round_trip(rp):
 
 
 def test_agent_value_is_differentiable_in_psi(rp):
-    agent = rp.Agent(24, 3, 4)
+    agent = walker_agent(rp)
     x, psi = torch.randn(8, 24), torch.tensor([[2.5, 0.1, 0.005]] * 8, requires_grad=True)
     action, logprob, entropy, value = agent.get_action_and_value(x, psi)
     assert action.shape == (8, 4) and logprob.shape == (8,) and entropy.shape == (8,) and value.shape == (8, 1)
@@ -166,12 +171,20 @@ def check_run(run_dir, method):
 
 @pytest.mark.parametrize(
     "extra, method",
-    [([], "reparam"), (["--beta", "1.0"], "reparam-m"), (["--bidirectional", "--async-envs"], "reparam-a")],
+    [([], "reparam"), (["--beta", "1.0", "--capture-video"], "reparam-m"), (["--bidirectional", "--async-envs"], "reparam-a")],
 )
 def test_smoke(tmp_path, extra, method):
     run([*SMOKE, *extra], tmp_path, "run")
     results = check_run(tmp_path / "run", method)
     assert results["args"]["beta"] == (1.0 if "--beta" in extra else 0.0)
+    gifs = sorted((tmp_path / "run" / "videos").glob("*.gif"))
+    if "--capture-video" in extra:
+        from PIL import Image
+
+        assert [g.name for g in gifs] == ["eval_1000.gif", "eval_2000.gif"]
+        assert Image.open(gifs[0]).n_frames > 10
+    else:
+        assert not gifs
 
 
 def test_same_seed_same_result(tmp_path):

@@ -1,0 +1,112 @@
+"""Training throughput of a script against the raw throughput of its own vector env, measured in one run.
+
+    python experiments/bench_training.py --script reparam_ppo_walker.py [--steps 20000]
+    python experiments/bench_training.py --script reparam_ppo_carracing.py --steps 5000
+
+1. Raw: the script's ``make_env`` in the script's default vector env (sync or async as the script defaults),
+   stepped with uniform random actions for ``--steps`` steps (autoreset included), no policy.
+2. Training: the script itself for ``--steps`` steps (evaluation switched off except the final one, one test
+   episode), in a subprocess; its ``results.json`` holds the time spent per phase (env stepping, policy
+   inference, PPO update, curriculum step, evaluation).
+
+Prints both, the ratio, where the training time goes per 1000 steps, and the projected wall time of a 1M-step
+run (training time only, and with the scripts' default evaluation every 10k steps measured separately with
+``--eval-seconds``, which times one default E_eval evaluation of an untrained agent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def load_script(path: Path):
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def raw_throughput(module, steps: int, seed: int = 0) -> float:
+    args = module.Args()
+    cls = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
+    vec = cls(
+        [module.make_env(args.env_id, None) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+    vec.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    low, high = vec.single_action_space.low, vec.single_action_space.high
+    actions = rng.uniform(low, high, size=(steps // args.num_envs, args.num_envs, *low.shape)).astype(np.float32)
+    start = time.perf_counter()
+    for a in actions:
+        vec.step(a)
+    elapsed = time.perf_counter() - start
+    vec.close()
+    return len(actions) * args.num_envs / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--script", default="reparam_ppo_walker.py")
+    parser.add_argument("--steps", type=int, default=20000)
+    parser.add_argument("--eval-seconds", action="store_true", help="also time one default evaluation (E_eval)")
+    cli = parser.parse_args()
+    script = ROOT / cli.script
+    module = load_script(script)
+    args = module.Args()
+    if cli.steps < args.num_envs * args.num_steps:
+        parser.error(f"--steps must be at least one update ({args.num_envs * args.num_steps})")
+
+    raw = raw_throughput(module, cli.steps)
+    with tempfile.TemporaryDirectory() as runs:
+        cmd = [sys.executable, str(script), "--total-timesteps", str(cli.steps), "--eval-freq", str(10**9)]
+        cmd += ["--eval-episodes", "1", "--test-episodes", "1", "--runs-dir", runs, "--run-name", "bench"]
+        wall = time.perf_counter()
+        subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - wall
+        results = json.loads((Path(runs) / "bench" / "results.json").read_text())
+    timers = results["extra"]["timers_s"]
+    steps = results["curriculum_curve"][-1][0]
+    train = results["train_time_s"] - timers["eval"]
+    sps = steps / train
+    print(f"script: {cli.script}  ({args.num_envs} envs x {args.num_steps} steps, {'async' if args.async_envs else 'sync'})")
+    print(f"raw vector env, random actions: {raw:8.0f} steps/s")
+    print(f"training loop (no evaluation):  {sps:8.0f} steps/s  = {sps / raw:.0%} of raw")
+    print(f"process wall time for {steps} steps: {wall:.1f} s (imports, env start-up, one eval and one test episode included)")
+    print("per 1000 training steps:")
+    for k in ("env", "inference", "update", "curriculum"):
+        print(f"  {k:<11} {1000 * timers[k] / steps:7.3f} s")
+    other = train - sum(timers[k] for k in ("env", "inference", "update", "curriculum"))
+    print(f"  {'other':<11} {1000 * other / steps:7.3f} s")
+    projected = 1_000_000 / sps
+    print(f"projected 1M steps, training only: {projected / 60:.1f} min")
+    if cli.eval_seconds:
+        import torch
+
+        env = gym.make(args.env_id)
+        agent = module.Agent(env.observation_space, env.action_space).eval()
+        env.close()
+        t0 = time.perf_counter()
+        module.evaluate_policy(agent, torch.device("cpu"), module.envs.eval_set(module.ENV_NAME)[: args.eval_episodes], args)
+        one_eval = time.perf_counter() - t0
+        n_evals = 1_000_000 // args.eval_freq
+        print(f"one E_eval evaluation ({args.eval_episodes} episodes, untrained agent): {one_eval:.1f} s")
+        print(f"projected 1M steps with {n_evals} evaluations: {(projected + n_evals * one_eval) / 60:.1f} min")
+
+
+if __name__ == "__main__":
+    main()
