@@ -18,8 +18,15 @@ from torch.utils.tensorboard import SummaryWriter
 
 import envs
 
-ENV_NAME = "walker"
-OBS_KEY = "state"  # the observation x; psi is obs["params"]
+
+def env_name(args):
+    """The benchmark this script trains on (the baselines take it from --env)."""
+    return "walker"
+
+
+def fill_defaults(args):
+    """The defaults that depend on the env (the baselines' --env); this script has one env and its Args has them."""
+    return args
 
 
 @dataclass
@@ -129,7 +136,8 @@ class UsageError(Exception):
 
 def check_args(args):
     """Reject impossible settings with one clear line instead of a traceback deep in the loop."""
-    batch_size, n_eval, n_test = args.num_envs * args.num_steps, len(envs.eval_set(ENV_NAME)), len(envs.test_set(ENV_NAME))
+    name, batch_size = env_name(args), args.num_envs * args.num_steps
+    n_eval, n_test = len(envs.eval_set(name)), len(envs.test_set(name))
     positive = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "learning_rate", "clip_coef"]
     positive += [
         "max_grad_norm",
@@ -189,7 +197,7 @@ class Agent(nn.Module):
 
     def __init__(self, obs_space, action_space):
         super().__init__()
-        in_dim, act_dim = obs_space[OBS_KEY].shape[0] + obs_space["params"].shape[0], action_space.shape[0]
+        in_dim, act_dim = obs_space["state"].shape[0] + obs_space["params"].shape[0], action_space.shape[0]
         self.critic = nn.Sequential(
             layer_init(nn.Linear(in_dim, 64)),
             nn.Tanh(),
@@ -212,9 +220,8 @@ class Agent(nn.Module):
     def get_action_and_value(self, x, psi, action=None):
         h = torch.cat([x, psi], 1)
         action_mean = self.actor_mean(h)
-        probs = Normal(
-            action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False
-        )  # checks: 40% of its cost
+        # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
+        probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
         if action is None:
             action = probs.sample()
         return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(h)
@@ -224,6 +231,10 @@ class Agent(nn.Module):
         return self.actor_mean(torch.cat([x, psi], 1))
 
 
+def make_agent(args, obs_space, action_space):
+    return Agent(obs_space, action_space)
+
+
 # === the curriculum: Reparam (paper §3.2, Algorithm 1 lines 5-8) ===
 def method_name(args):
     return "reparam-a" if args.bidirectional else "reparam-m" if args.beta > 0 else "reparam"
@@ -231,7 +242,7 @@ def method_name(args):
 
 def curriculum_checks(args, batch_size):
     """(message, ok, value) for the curriculum's arguments; `check_args` reports the first failure."""
-    space, ratio = envs.param_space(ENV_NAME), args.curriculum_lr_ratio
+    space, ratio = envs.param_space(env_name(args)), args.curriculum_lr_ratio
     if args.init_bound is not None:
         space.validate_in_range(args.init_bound, what="--init-bound")
     return [
@@ -269,7 +280,7 @@ class Curriculum:
     """Reparam's moving upper bound psi_t: training episodes draw psi ~ U[psi_min, psi_t]."""
 
     def __init__(self, args):
-        space = envs.param_space(ENV_NAME)
+        space = envs.param_space(env_name(args))
         self.names, self.psi_min, self.psi_max = space.names, space.low.copy(), space.high.copy()
         self.psi_t = np.array(space.init_bound if args.init_bound is None else args.init_bound, dtype=np.float64)
         self.psi_prev = self.psi_t.copy()  # the bound before the previous update: delta = 0 at the first update
@@ -299,6 +310,10 @@ class Curriculum:
         new = bound_step(self.psi_t, self.g, self.lr, alpha_t, self.psi_min, self.psi_max, self.bidirectional)
         self.psi_prev, self.psi_t = self.psi_t, new
         return {"objective": float(L), "alpha_t": alpha_t}
+
+    def describe(self):
+        """The console progress line's view of the curriculum."""
+        return "psi_t (" + ", ".join(f"{n}={v:.4g}" for n, v in zip(self.names, self.psi_t)) + ")"
 
     def summary(self):
         out = {f"upper_{n}": float(v) for n, v in zip(self.names, self.psi_t)}
@@ -333,21 +348,22 @@ def load_checkpoint(path):
         raise UsageError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from None
 
 
-def policy(agent, device):
+def policy(agent, device, obs_key):
     """The deterministic policy obs -> actions (mean action), for evaluation."""
 
     def act(obs):
         with torch.no_grad():
-            x, psi = torch.as_tensor(obs[OBS_KEY], device=device), torch.as_tensor(obs["params"], device=device)
+            x, psi = torch.as_tensor(obs[obs_key], device=device), torch.as_tensor(obs["params"], device=device)
             return agent.act(x, psi).cpu().numpy()
 
     return act
 
 
 def evaluate_policy(agent, device, pairs, args):
-    act = policy(agent, device)
+    name = env_name(args)
+    act = policy(agent, device, envs.OBS_KEYS[name])
     return envs.evaluate(
-        act, ENV_NAME, pairs, num_envs=args.eval_envs, asynchronous=args.async_envs, max_steps=args.max_episode_steps
+        act, name, pairs, num_envs=args.eval_envs, asynchronous=args.async_envs, max_steps=args.max_episode_steps
     )
 
 
@@ -360,7 +376,7 @@ def record_video(agent, device, pair, args, path, max_frames=300):
         render_mode="rgb_array",
         **({} if args.max_episode_steps is None else {"max_episode_steps": args.max_episode_steps}),
     )
-    act, (psi, seed) = policy(agent, device), pair
+    act, (psi, seed) = policy(agent, device, envs.OBS_KEYS[env_name(args)]), pair
     obs, _ = env.reset(seed=int(seed), options={"params": psi})
     frames, done = [env.render()], False
     while not done:
@@ -383,12 +399,15 @@ def main(args):
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume)
         args = Args(**{**ckpt["args"], "resume": args.resume, "total_timesteps": args.total_timesteps})
+    args = fill_defaults(args)
     check_args(args)
+    name = env_name(args)
+    obs_key = envs.OBS_KEYS[name]  # the observation x ("state" or "image"); psi is obs["params"]
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)
     args.num_iterations = max(1, args.total_timesteps // args.batch_size)
     if args.run_name is None:
-        args.run_name = f"{ENV_NAME}__{method_name(args)}__{args.seed}__{int(time.time())}"
+        args.run_name = f"{name}__{method_name(args)}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.runs_dir, args.run_name)
     os.makedirs(run_dir, exist_ok=True)
     writer = SummaryWriter(run_dir)
@@ -408,12 +427,12 @@ def main(args):
     env_fns = [make_env(args.env_id, args.max_episode_steps) for _ in range(args.num_envs)]
     vec = vec_cls(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     assert isinstance(vec.single_action_space, gym.spaces.Box), "only continuous action space is supported"
-    x_space, psi_space = vec.single_observation_space[OBS_KEY], vec.single_observation_space["params"]
+    x_space, psi_space = vec.single_observation_space[obs_key], vec.single_observation_space["params"]
 
-    agent = Agent(vec.single_observation_space, vec.single_action_space).to(device)
+    agent = make_agent(args, vec.single_observation_space, vec.single_action_space).to(device)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: ~20% faster steps
     curriculum = Curriculum(args)
-    eval_pairs = envs.eval_set(ENV_NAME)[: args.eval_episodes]
+    eval_pairs = envs.eval_set(name)[: args.eval_episodes]
     act_low, act_high = vec.single_action_space.low, vec.single_action_space.high
 
     # ALGO Logic: Storage setup
@@ -443,7 +462,7 @@ def main(args):
         queued = np.array(ckpt["queued"])
         vec.set_attr("next_params", list(queued))
         print(f"resumed {args.resume} at step {global_step}", flush=True)
-    episode_x0 = [next_obs[OBS_KEY][i].copy() for i in range(args.num_envs)] if ckpt is None else ckpt["episode_x0"]
+    episode_x0 = [next_obs[obs_key][i].copy() for i in range(args.num_envs)] if ckpt is None else ckpt["episode_x0"]
     next_done = torch.zeros(args.num_envs).to(device)
     timers = dict.fromkeys(["env", "inference", "update", "curriculum", "eval"], 0.0)
     start_time, start_step, last_print, train_time_before = time.time(), global_step, 0.0, progress["train_time"]
@@ -490,7 +509,7 @@ def main(args):
 
         for step in range(0, args.num_steps):
             global_step += args.num_envs
-            obs_x[step] = torch.as_tensor(next_obs[OBS_KEY], device=device)
+            obs_x[step] = torch.as_tensor(next_obs[obs_key], device=device)
             obs_psi[step] = torch.as_tensor(next_obs["params"], device=device)
             dones[step] = next_done
 
@@ -512,7 +531,7 @@ def main(args):
             if truncated_only.any():  # a time limit is not a terminal state: bootstrap with V(final observation)
                 final = infos["final_obs"][truncated_only]
                 with torch.no_grad():
-                    fx = torch.as_tensor(np.stack([o[OBS_KEY] for o in final]), device=device)
+                    fx = torch.as_tensor(np.stack([o[obs_key] for o in final]), device=device)
                     fpsi = torch.as_tensor(np.stack([o["params"] for o in final]), device=device)
                     reward = reward.astype(np.float64)
                     reward[truncated_only] += args.gamma * agent.get_value(fx, fpsi).flatten().cpu().numpy()
@@ -525,7 +544,7 @@ def main(args):
                     writer.add_scalar("charts/episodic_return", ep_return, global_step)
                     writer.add_scalar("charts/episodic_length", ep_length, global_step)
                     curriculum.record_episode(final_info["params"][i], ep_return, episode_x0[i])
-                    episode_x0[i] = next_obs[OBS_KEY][i].copy()
+                    episode_x0[i] = next_obs[obs_key][i].copy()
                     progress["last_return"] = ep_return
                 queued[next_done_np] = curriculum.sample(int(next_done_np.sum()))
                 vec.set_attr("next_params", list(queued))
@@ -534,7 +553,7 @@ def main(args):
         t0 = time.time()
         with torch.no_grad():
             next_value = agent.get_value(
-                torch.as_tensor(next_obs[OBS_KEY], device=device), torch.as_tensor(next_obs["params"], device=device)
+                torch.as_tensor(next_obs[obs_key], device=device), torch.as_tensor(next_obs["params"], device=device)
             ).reshape(1, -1)
             advantages = torch.zeros_like(rewards).to(device)
             lastgaelam = 0
@@ -646,11 +665,10 @@ def main(args):
         if time.time() - last_print > 10 or is_last:
             last_print = time.time()
             eta = (args.num_iterations - iteration) * elapsed / max(iteration - start_iteration + 1, 1)
-            bounds = ", ".join(f"{n}={v:.4g}" for n, v in zip(curriculum.names, curriculum.psi_t))
             best, last = progress["best"][1] if progress["best"] else float("nan"), progress.get("last_return", float("nan"))
             print(
                 f"step {global_step}/{args.total_timesteps} | SPS {sps} | return {last:.1f} | best eval {best:.1f}"
-                f" | psi_t ({bounds}) | ETA {eta / 60:.1f} min",
+                f" | {curriculum.describe()} | ETA {eta / 60:.1f} min",
                 flush=True,
             )
     vec.close()
@@ -659,14 +677,14 @@ def main(args):
     best = torch.load(os.path.join(run_dir, "best.pt"), map_location=device, weights_only=False)
     agent.load_state_dict(best["agent"])
     t0 = time.time()
-    records = evaluate_policy(agent, device, envs.test_set(ENV_NAME)[: args.test_episodes], args)
-    test = envs.aggregate(records, ENV_NAME)
+    records = evaluate_policy(agent, device, envs.test_set(name)[: args.test_episodes], args)
+    test = envs.aggregate(records, name)
     for k, v in test.items():
         writer.add_scalar(f"test/{k}", v, global_step)
     path = envs.write_results(
         os.path.join(run_dir, "results.json"),
         args=asdict(args),
-        env=ENV_NAME,
+        env=name,
         method=method_name(args),
         seed=args.seed,
         train_time_s=progress["train_time"],

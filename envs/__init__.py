@@ -17,6 +17,7 @@ from envs.protocol import ResultsError, aggregate, eval_set, evaluate, git_commi
 from envs.replay import EpisodeReplay
 from envs.walker import BipedalWalkerTerrain
 
+OBS_KEYS = {"carracing": "image", "walker": "state"}  # the observation x beside psi = obs["params"]
 ENV_IDS = {"carracing": "CarRacingObstacles-v0", "walker": "BipedalWalkerTerrain-v0"}
 
 if "CarRacingObstacles-v0" not in gym.registry:
@@ -24,6 +25,6 @@ if "CarRacingObstacles-v0" not in gym.registry:
 if "BipedalWalkerTerrain-v0" not in gym.registry:
     gym.register(id="BipedalWalkerTerrain-v0", entry_point="envs.walker:BipedalWalkerTerrain", max_episode_steps=1600)
 
-__all__ = ["ENV_IDS", "BipedalWalkerTerrain", "CarRacingObstacles", "ParamSpace", "param_space"]
+__all__ = ["ENV_IDS", "OBS_KEYS", "BipedalWalkerTerrain", "CarRacingObstacles", "ParamSpace", "param_space"]
 __all__ += ["ResultsError", "aggregate", "eval_set", "evaluate", "git_commit", "iqm", "read_results", "test_set"]
 __all__ += ["write_results", "EpisodeReplay"]

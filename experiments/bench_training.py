@@ -2,6 +2,7 @@
 
     python experiments/bench_training.py --script reparam_ppo_walker.py [--steps 20000]
     python experiments/bench_training.py --script reparam_ppo_carracing.py --steps 5000
+    python experiments/bench_training.py --torch-threads 2     # other flags go to the script
 
 1. Raw: the script's ``make_env`` in the script's default vector env (sync or async as the script defaults),
    stepped with uniform random actions for ``--steps`` steps (autoreset included), no policy.
@@ -64,7 +65,7 @@ def main() -> None:
     parser.add_argument("--script", default="reparam_ppo_walker.py")
     parser.add_argument("--steps", type=int, default=20000)
     parser.add_argument("--eval-seconds", action="store_true", help="also time one default evaluation (E_eval)")
-    cli = parser.parse_args()
+    cli, script_args = parser.parse_known_args()  # anything else is passed to the script, e.g. --torch-threads 2
     script = ROOT / cli.script
     module = load_script(script)
     args = module.Args()
@@ -74,7 +75,7 @@ def main() -> None:
     raw = raw_throughput(module, cli.steps)
     with tempfile.TemporaryDirectory() as runs:
         cmd = [sys.executable, str(script), "--total-timesteps", str(cli.steps), "--eval-freq", str(10**9)]
-        cmd += ["--eval-episodes", "1", "--test-episodes", "1", "--runs-dir", runs, "--run-name", "bench"]
+        cmd += ["--eval-episodes", "1", "--test-episodes", "1", "--runs-dir", runs, "--run-name", "bench", *script_args]
         wall = time.perf_counter()
         subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
         wall = time.perf_counter() - wall
@@ -98,10 +99,12 @@ def main() -> None:
         import torch
 
         env = gym.make(args.env_id)
-        agent = module.Agent(env.observation_space, env.action_space).eval()
+        agent = module.make_agent(args, env.observation_space, env.action_space).eval()
         env.close()
         t0 = time.perf_counter()
-        module.evaluate_policy(agent, torch.device("cpu"), module.envs.eval_set(module.ENV_NAME)[: args.eval_episodes], args)
+        module.evaluate_policy(
+            agent, torch.device("cpu"), module.envs.eval_set(module.env_name(args))[: args.eval_episodes], args
+        )
         one_eval = time.perf_counter() - t0
         n_evals = 1_000_000 // args.eval_freq
         print(f"one E_eval evaluation ({args.eval_episodes} episodes, untrained agent): {one_eval:.1f} s")

@@ -1,47 +1,30 @@
 """reparam_ppo_walker.py: the curriculum math, end-to-end smoke runs, determinism, resume and bad input."""
 
-import importlib.util
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import ENV, ROOT, check_run, load_script, run_script
 
 import envs
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "reparam_ppo_walker.py"
 SMOKE = ["--total-timesteps", "2000", "--eval-freq", "1000", "--eval-episodes", "2", "--test-episodes", "2"]
 SMOKE += ["--max-episode-steps", "200", "--eval-envs", "2"]
 
 
-def load_script(path=SCRIPT):
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def rp():
-    return load_script()
+    return load_script(SCRIPT)
 
 
-ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy", "OMP_NUM_THREADS": "1"}  # equal thread counts: equal float sums
-
-
-def run(args, runs_dir, name, check=True, **kwargs):
-    cmd = [sys.executable, str(SCRIPT), *args, "--runs-dir", str(runs_dir), "--run-name", name]
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=300, **kwargs)
-    if check:
-        assert out.returncode == 0, out.stderr[-3000:]
-    return out
+def run(args, runs_dir, name, check=True):
+    return run_script(SCRIPT, args, runs_dir, name, check=check)
 
 
 def walker_agent(rp):
@@ -155,27 +138,13 @@ def test_agent_value_is_differentiable_in_psi(rp):
 
 
 # -- end to end -----------------------------------------------------------------------------------------------
-def check_run(run_dir, method):
-    results = envs.read_results(run_dir / "results.json")
-    assert results["method"] == method and results["env"] == "walker"
-    assert list(run_dir.glob("events.out.tfevents.*"))
-    assert (run_dir / "last.pt").exists() and (run_dir / "best.pt").exists()
-    assert [s for s, _, _ in results["eval_curve"]] == [1000, 2000]
-    assert results["test"]["n"] == 2 and len(results["test_episodes"]) == 2
-    sp = envs.param_space("walker")
-    for _, summary in results["curriculum_curve"]:
-        upper = np.array([summary[f"upper_{n}"] for n in sp.names])
-        assert np.all(upper >= sp.low) and np.all(upper <= sp.high)
-    return results
-
-
 @pytest.mark.parametrize(
     "extra, method",
     [([], "reparam"), (["--beta", "1.0", "--capture-video"], "reparam-m"), (["--bidirectional", "--async-envs"], "reparam-a")],
 )
 def test_smoke(tmp_path, extra, method):
     run([*SMOKE, *extra], tmp_path, "run")
-    results = check_run(tmp_path / "run", method)
+    results = check_run(tmp_path / "run", "walker", method, [1000, 2000], 2)
     assert results["args"]["beta"] == (1.0 if "--beta" in extra else 0.0)
     gifs = sorted((tmp_path / "run" / "videos").glob("*.gif"))
     if "--capture-video" in extra:
