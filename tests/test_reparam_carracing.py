@@ -1,0 +1,109 @@
+"""reparam_ppo_carracing.py: the multi-input agent, end-to-end smoke runs, resume, bad input."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from helpers import ENV, ROOT, check_run, load_script, run_script
+
+import envs
+
+SCRIPT = ROOT / "reparam_ppo_carracing.py"
+SMOKE = ["--total-timesteps", "2000", "--eval-freq", "1000", "--eval-episodes", "2", "--test-episodes", "2"]
+SMOKE += ["--max-episode-steps", "150", "--eval-envs", "2"]
+
+
+@pytest.fixture(scope="module")
+def rc():
+    return load_script(SCRIPT)
+
+
+def make_agent(rc):
+    env = envs.CarRacingObstacles()
+    return rc.make_agent(rc.Args(), env.observation_space, env.action_space), env
+
+
+def test_agent_shapes_and_uint8_input(rc):
+    agent, env = make_agent(rc)
+    obs, _ = env.reset(seed=0)
+    x = torch.as_tensor(np.stack([obs["image"]] * 5))
+    psi = torch.as_tensor(np.stack([obs["params"]] * 5))
+    assert x.dtype == torch.uint8
+    action, logprob, entropy, value = agent.get_action_and_value(x, psi)
+    assert action.shape == (5, 3) and logprob.shape == (5,) and entropy.shape == (5,) and value.shape == (5, 1)
+    assert agent.get_value(x, psi).shape == (5, 1) and agent.act(x, psi).shape == (5, 3)
+    _, logprob2, _, _ = agent.get_action_and_value(x, psi, action)
+    torch.testing.assert_close(logprob, logprob2)
+    conv_out = agent.cnn[:-2](x.permute(0, 3, 1, 2).float() / 255)
+    assert conv_out.shape == (5, 64 * 8 * 8)  # the Nature CNN on 96 x 96 images
+
+
+def test_value_gradient_in_psi_is_finite_and_nonzero(rc):
+    agent, env = make_agent(rc)
+    obs, _ = env.reset(seed=1)
+    x = torch.as_tensor(np.stack([obs["image"]] * 4))
+    psi = torch.tensor([[0.4, 0.08]] * 4, requires_grad=True)
+    (g,) = torch.autograd.grad(agent.get_value(x, psi).sum(), psi)
+    assert torch.isfinite(g).all() and (g.abs() > 0).all()
+
+
+def test_curriculum_defaults_are_the_papers(rc):
+    args = rc.Args()
+    assert args.learning_rate == 5e-4 and args.curriculum_lr == 2e-4 and args.curriculum_lr_ratio == (1.0, 8.0)
+    assert args.n_critic_samples == 200 and args.num_envs * args.num_steps == 1000
+    cur = rc.Curriculum(args)
+    np.testing.assert_array_equal(cur.psi_t, [0.32, 0.051])
+    np.testing.assert_allclose(cur.lr, [2e-4, 16e-4])
+
+
+@pytest.mark.parametrize(
+    "extra, method",
+    [
+        (["--beta", "0.0", "--update-epochs", "3"], "reparam"),
+        (["--beta", "1.0"], "reparam-m"),  # the user's command, with the full PPO update
+        (["--bidirectional", "--update-epochs", "3"], "reparam-a"),
+    ],
+)
+def test_smoke(tmp_path, extra, method):
+    run_script(SCRIPT, [*SMOKE, *extra], tmp_path, "run")
+    results = check_run(tmp_path / "run", "carracing", method, [1000, 2000], 2)
+    assert {"collisions", "collision_ratio", "tiles_visited", "grass_ratio"} <= set(results["test"])
+    assert results["args"]["async_envs"] is True
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path):
+    args = [*SMOKE, "--total-timesteps", "3000", "--checkpoint-freq", "1", "--no-async-envs", "--torch-threads", "1"]
+    args += ["--update-epochs", "2"]
+    run_script(SCRIPT, args, tmp_path, "whole")
+    cmd = [sys.executable, str(SCRIPT), *args, "--runs-dir", str(tmp_path), "--run-name", "killed"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = tmp_path / "killed" / "last.pt"
+    deadline = time.time() + 120
+    while not last.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert last.exists() and not (tmp_path / "killed" / "results.json").exists()
+    run_script(SCRIPT, ["--resume", str(last), "--total-timesteps", "3000"], tmp_path, "ignored")
+    whole = envs.read_results(tmp_path / "whole" / "results.json")
+    resumed = envs.read_results(tmp_path / "killed" / "results.json")
+    assert resumed["curriculum_curve"] == whole["curriculum_curve"]
+    assert resumed["eval_curve"] == whole["eval_curve"]
+    assert resumed["test_episodes"] == whole["test_episodes"]
+
+
+@pytest.mark.parametrize(
+    "bad, needle",
+    [
+        (["--curriculum-lr-ratio", "1", "8", "2"], "--curriculum-lr-ratio needs 2 values >= 0"),
+        (["--init-bound", "0.9", "0.06"], "kappa=0.9 is outside the curriculum range [0.31, 0.71]"),
+        (["--num-steps", "-5"], "--num-steps must be > 0"),
+    ],
+)
+def test_bad_cli_input_is_one_clear_line(tmp_path, bad, needle):
+    out = run_script(SCRIPT, [*SMOKE, *bad], tmp_path, "bad", check=False)
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and needle in out.stderr
