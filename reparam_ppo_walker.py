@@ -139,29 +139,18 @@ def check_args(args):
     name, batch_size = env_name(args), args.num_envs * args.num_steps
     n_eval, n_test = len(envs.eval_set(name)), len(envs.test_set(name))
     positive = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "learning_rate", "clip_coef"]
-    positive += [
-        "max_grad_norm",
-        "eval_freq",
-        "eval_episodes",
-        "test_episodes",
-        "eval_envs",
-        "checkpoint_freq",
-        "torch_threads",
-    ]
-    checks = [(f"--{n} must be > 0", getattr(args, n) > 0, getattr(args, n)) for n in positive]
+    positive += ["max_grad_norm", "eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq"]
+    checks = [(f"--{n} must be > 0", getattr(args, n) > 0, getattr(args, n)) for n in [*positive, "torch_threads"]]
     checks += [(f"--{n} must be in (0, 1]", 0 < getattr(args, n) <= 1, getattr(args, n)) for n in ["gamma", "gae_lambda"]]
     checks += [(f"--{n} must be >= 0", getattr(args, n) >= 0, getattr(args, n)) for n in ["ent_coef", "vf_coef"]]
+    limit = args.max_episode_steps
     checks += [
         (
             f"--num-minibatches must be <= the batch size {batch_size}",
             args.num_minibatches <= batch_size,
             args.num_minibatches,
         ),
-        (
-            "--max-episode-steps must be > 0",
-            args.max_episode_steps is None or args.max_episode_steps > 0,
-            args.max_episode_steps,
-        ),
+        ("--max-episode-steps must be > 0", limit is None or limit > 0, limit),
         (f"--eval-episodes must be <= {n_eval}", args.eval_episodes <= n_eval, args.eval_episodes),
         (f"--test-episodes must be <= {n_test}", args.test_episodes <= n_test, args.test_episodes),
     ]
@@ -398,7 +387,14 @@ def main(args):
     ckpt = None
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume)
-        args = Args(**{**ckpt["args"], "resume": args.resume, "total_timesteps": args.total_timesteps})
+        runs_dir, run_name = os.path.split(os.path.dirname(os.path.abspath(args.resume)))  # wherever the run now lies
+        overrides = {
+            "resume": args.resume,
+            "total_timesteps": args.total_timesteps,
+            "runs_dir": runs_dir,
+            "run_name": run_name,
+        }
+        args = Args(**{**ckpt["args"], **overrides})
     args = fill_defaults(args)
     check_args(args)
     name = env_name(args)
@@ -457,6 +453,8 @@ def main(args):
         global_step, start_iteration, progress = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["progress"]
         random.setstate(ckpt["rng"]["python"])
         torch.set_rng_state(ckpt["rng"]["torch"])
+        if device.type == "cuda" and ckpt["rng"]["cuda"]:
+            torch.cuda.set_rng_state_all(ckpt["rng"]["cuda"])
         for i, record in enumerate(ckpt["env_records"]):
             next_obs, _ = vec.reset(options={"reset_mask": np.arange(args.num_envs) == i, "replay": record})
         queued = np.array(ckpt["queued"])
@@ -474,7 +472,7 @@ def main(args):
             "curriculum": curriculum.state_dict(),
             "global_step": global_step,
             "iteration": iteration,
-            "rng": {"python": random.getstate(), "torch": torch.get_rng_state()},
+            "rng": {"python": random.getstate(), "torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state_all()},
             "args": asdict(args),
             "progress": progress,
             "env_records": vec.get_attr("record"),
