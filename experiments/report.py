@@ -1,0 +1,542 @@
+"""Tables and figures of the paper from the runs' results.json files (and nothing else).
+
+    python experiments/report.py runs/sweep --out report                  # every env, method and seed found
+    python experiments/report.py runs/sweep --out report --methods all --seeds 0-4   # and flag what is missing
+    python experiments/report.py runs/sweep --out report --env walker --bootstrap 5000
+
+Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_results``) and writes to ``--out``:
+
+* ``report.md``: everything below for every env, with the figures and the warnings;
+* ``table_<env>.md`` / ``.tex``: paper tables 1-2, one row per method in the paper's order: training time,
+  test reward (mean over seeds of each seed's mean ± std over seeds), the env's metrics;
+* ``per_seed_<env>.md`` / ``.tex``: paper tables 5-6, per seed mean ± std and IQM of the test returns, and
+  their average;
+* ``iqm_ci_<env>.md`` / ``.tex`` / ``.png``: the IQM of each method with a 95% stratified-bootstrap confidence
+  interval (seeds resampled, then the episodes within each seed);
+* ``eval_curves_<env>.png``: E_eval return during training, mean ± 1 SEM over seeds (paper figure 4);
+* ``curriculum_<env>.png``: the curriculum's bounds (upper/lower) or distribution means per method and
+  parameter over training, mean over seeds (paper figure 5);
+* ``summary.json``: the numbers of the tables.
+
+An incomplete grid (a method without some seed, relative to the methods and seeds found in that env, or to
+``--methods``/``--seeds`` when given) is printed as a warning and marked in the tables, e.g. "(3/5 seeds)".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from sweep import ENVS, METHODS, UsageError, parse_envs, parse_methods, parse_seeds  # noqa: E402
+
+import envs  # noqa: E402
+
+LABELS = {
+    "vanilla": "Vanilla",
+    "random": "Random",
+    "manual": "Manual",
+    "sprl": "SPRL",
+    "alpgmm": "ALP-GMM",
+    "frontier": "Frontier",
+    "reparam-r": "Reparam-R",
+    "reparam": "Reparam",
+    "reparam-m": "Reparam-M",
+    "reparam-a": "Reparam-A",
+}
+ABLATIONS = ("reparam-m", "reparam-a")  # below the "Ablations" line of tables 1-2
+# results.json "method" -> the paper's name (the reverse baseline calls itself "reverse")
+ALIASES = {"reverse": "reparam-r", "alp-gmm": "alpgmm", "alp_gmm": "alpgmm", "random_sampling": "random"}
+ENV_TITLES = {"carracing": "CarRacing", "walker": "BipedalWalker"}
+# (key of the test aggregates, column title, format): the paper's metrics (§4.1)
+METRICS = {
+    "carracing": [
+        ("collisions", "collisions", "{:.3f}"),
+        ("collision_ratio", "collision ratio", "{:.4f}"),
+        ("tiles_visited", "tiles visited", "{:.1f}"),
+        ("grass_ratio", "grass ratio", "{:.4f}"),
+    ],
+    "walker": [
+        ("pit_fall_ratio", "pit-fall ratio", "{:.4f}"),
+        ("slope_failure_ratio", "slope-failure ratio", "{:.4f}"),
+        ("slip_failure_ratio", "slip-failure ratio", "{:.4f}"),
+        ("walking_steps", "walking steps", "{:.1f}"),
+    ],
+}
+CURVE_PREFIXES = ("upper_", "lower_", "mu_", "mean_")  # plotted per parameter; sigma_ shades mu_ +- sigma
+PAPER_TEST_EPISODES = 500
+
+
+# -- reading ----------------------------------------------------------------------------------------------------
+def canonical_method(name: str) -> str:
+    return ALIASES.get(name, name)
+
+
+def label(method: str) -> str:
+    return LABELS.get(method, method)
+
+
+def method_order(methods) -> list[str]:
+    """The paper's order (sweep.METHODS), then any other method names found, alphabetically."""
+    known = [m for m in METHODS if m in methods]
+    return known + sorted(m for m in methods if m not in METHODS)
+
+
+def load_runs(runs_dir: Path, warnings: list[str]) -> dict:
+    """``{env: {method: {seed: results}}}`` from every results.json below ``runs_dir``."""
+    grid: dict = {}
+    paths: dict = {}
+    for path in sorted(runs_dir.rglob("results.json")):
+        try:
+            r = envs.read_results(path)
+        except (envs.ResultsError, OSError, UnicodeDecodeError) as e:
+            warnings.append(f"skipped an unreadable results file: {e}")
+            continue
+        env, method, seed = r["env"], canonical_method(r["method"]), r["seed"]
+        key = (env, method, seed)
+        if key in paths:  # two runs of one grid cell: keep the newer, say so
+            old = paths[key]
+            keep = path if path.stat().st_mtime >= old.stat().st_mtime else old
+            warnings.append(f"{env}/{method}/seed {seed}: two results ({old}, {path}); using the newer, {keep}")
+            if keep == old:
+                continue
+        paths[key] = path
+        r["_path"] = str(path)
+        grid.setdefault(env, {}).setdefault(method, {})[seed] = r
+    return grid
+
+
+# -- statistics -------------------------------------------------------------------------------------------------
+def _iqm_rows(x: np.ndarray) -> np.ndarray:
+    """IQM of every row of ``x`` (as envs.iqm: drop int(n/4) values at each end, average the rest)."""
+    x = np.sort(x, axis=1)
+    k = int(0.25 * x.shape[1])
+    return x[:, k : x.shape[1] - k].mean(axis=1)
+
+
+def bootstrap_iqm(per_seed_returns: list[np.ndarray], n_boot: int = 2000, rng=None, level: float = 0.95):
+    """Point estimate and percentile CI of the mean over seeds of the per-seed IQM, by a stratified bootstrap.
+
+    Each resample draws as many seeds as there are, with replacement, and for each drawn seed (independently,
+    also when a seed is drawn twice) its episodes with replacement; the statistic is the mean of the drawn
+    seeds' IQMs. Returns ``(iqm, low, high)``.
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    seeds = [np.asarray(x, dtype=np.float64) for x in per_seed_returns]
+    if not seeds or any(x.size == 0 for x in seeds):
+        raise ValueError("bootstrap_iqm needs at least one seed, each with at least one episode")
+    point = float(np.mean([envs.iqm(x) for x in seeds]))
+    n = len(seeds)
+    pick = rng.integers(0, n, size=(n_boot, n))  # which seed fills each slot of each resample
+    total = np.zeros(n_boot)
+    for s, x in enumerate(seeds):
+        rows, _ = np.nonzero(pick == s)
+        if rows.size:
+            boot = _iqm_rows(x[rng.integers(0, x.size, size=(rows.size, x.size))])  # one episode resample per slot
+            total += np.bincount(rows, weights=boot, minlength=n_boot)
+    stats = total / n
+    alpha = (1.0 - level) / 2.0
+    low, high = np.quantile(stats, [alpha, 1.0 - alpha])
+    return point, float(low), float(high)
+
+
+def _mean(values) -> float:
+    values = [float(v) for v in values if v is not None]
+    return float(np.mean(values)) if values else math.nan
+
+
+def _std(values) -> float:
+    """Sample standard deviation (ddof 1); NaN for fewer than two values."""
+    values = [float(v) for v in values if v is not None]
+    return float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
+
+
+def method_stats(env: str, method: str, by_seed: dict, expected_seeds: list, n_boot: int, boot_seed: int, warnings: list):
+    seeds = sorted(s for s in by_seed if s in expected_seeds)
+    runs = [by_seed[s] for s in seeds]
+    missing = [s for s in expected_seeds if s not in by_seed]
+    out = {
+        "method": method,
+        "label": label(method),
+        "seeds": seeds,
+        "missing_seeds": missing,
+        "n_expected": len(expected_seeds),
+        "per_seed": {
+            str(s): {k: r["test"].get(k) for k in ("mean", "std", "iqm", "n")} | {"train_time_min": r["train_time_s"] / 60}
+            for s, r in zip(seeds, runs)
+        },
+    }
+    means = [r["test"].get("mean") for r in runs]
+    out["train_time_min"] = _mean(r["train_time_s"] / 60 for r in runs)
+    out["mean"], out["std"] = _mean(means), _std(means)
+    out["episode_std"] = _mean(r["test"].get("std") for r in runs)
+    out["iqm"] = _mean(r["test"].get("iqm") for r in runs)
+    out["metrics"] = {}
+    for key, _, _ in METRICS.get(env, []):
+        values = [r["test"].get(key) for r in runs]
+        if runs and any(v is None for v in values):
+            warnings.append(f"{env}/{method}: metric {key!r} missing in {sum(v is None for v in values)} of {len(runs)} runs")
+        out["metrics"][key] = _mean(values)
+    episodes = [np.array([float(e["return"]) for e in r["test_episodes"]]) for r in runs]
+    with_episodes = [x for x in episodes if x.size]
+    if len(with_episodes) < len(episodes):
+        lacking = len(episodes) - len(with_episodes)
+        warnings.append(f"{env}/{method}: {lacking} run(s) without test episodes, left out of the CI")
+    out["episodes"] = int(sum(x.size for x in with_episodes))
+    if with_episodes:
+        rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{method}".encode()]))
+        _, out["ci_low"], out["ci_high"] = bootstrap_iqm(with_episodes, n_boot=n_boot, rng=rng)
+    else:
+        out["ci_low"] = out["ci_high"] = math.nan
+    return out
+
+
+def curve_stats(curves: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per step (union over seeds): mean, SEM (ddof 1; 0 with one seed) and number of seeds, of ``{step: value}``."""
+    steps = np.array(sorted(set().union(*curves))) if curves else np.array([])
+    mean, sem, count = np.zeros(len(steps)), np.zeros(len(steps)), np.zeros(len(steps), dtype=int)
+    for i, step in enumerate(steps):
+        v = np.array([c[step] for c in curves if step in c and math.isfinite(c[step])])
+        count[i] = v.size
+        mean[i] = v.mean() if v.size else math.nan
+        sem[i] = v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else 0.0
+    return steps, mean, sem, count
+
+
+def build(grid: dict, envs_wanted, methods_wanted, seeds_wanted, n_boot: int, boot_seed: int, warnings: list) -> dict:
+    summary = {}
+    for env in envs_wanted or sorted(grid):
+        found = grid.get(env, {})
+        if not found:
+            warnings.append(f"{env}: no results found")
+            continue
+        if methods_wanted:
+            outside = sorted(m for m in found if m not in methods_wanted)
+            if outside:
+                warnings.append(f"{env}: ignored the runs of methods outside --methods: {', '.join(outside)}")
+        methods = method_order(methods_wanted or found)
+        seeds = sorted(seeds_wanted) if seeds_wanted else sorted(set().union(*(found[m] for m in methods if m in found)))
+        if seeds_wanted:
+            outside = sorted({s for m in methods for s in found.get(m, {}) if s not in seeds_wanted})
+            if outside:
+                warnings.append(f"{env}: ignored the runs of seeds outside --seeds: {outside}")
+        rows = [method_stats(env, m, found.get(m, {}), seeds, n_boot, boot_seed, warnings) for m in methods]
+        for row in rows:
+            if row["missing_seeds"]:
+                warnings.append(
+                    f"{env}/{row['method']}: {len(row['seeds'])}/{len(seeds)} seeds, missing seed(s) {row['missing_seeds']}"
+                )
+        used = [found[m][s] for m in methods for s in seeds if s in found.get(m, {})]
+        test_n = sorted({r["test"].get("n", len(r["test_episodes"])) for r in used})
+        if len(test_n) > 1:
+            warnings.append(f"{env}: runs tested on different numbers of E_test episodes {test_n}: not comparable")
+        steps = sorted({r["args"].get("total_timesteps") for r in used if isinstance(r.get("args"), dict)}, key=str)
+        if len(steps) > 1:
+            warnings.append(f"{env}: runs trained for different --total-timesteps {steps}")
+        summary[env] = {"methods": methods, "seeds": seeds, "test_episodes": test_n, "total_timesteps": steps, "rows": rows}
+    return summary
+
+
+# -- tables -----------------------------------------------------------------------------------------------------
+def fmt(value, spec: str = "{:.1f}") -> str:
+    return "n/a" if value is None or not math.isfinite(value) else spec.format(value)
+
+
+def pm(mean, std, spec: str = "{:.1f}") -> str:
+    if mean is None or not math.isfinite(mean):
+        return "n/a"
+    return spec.format(mean) + (f" ± {spec.format(std)}" if std is not None and math.isfinite(std) else "")
+
+
+def row_label(row: dict) -> str:
+    if not row["seeds"]:
+        return f"{row['label']} (no runs, 0/{row['n_expected']} seeds)"
+    if row["missing_seeds"]:
+        return f"{row['label']} ({len(row['seeds'])}/{row['n_expected']} seeds)"
+    return row["label"]
+
+
+def episodes_note(s: dict) -> str:
+    n = s["test_episodes"]
+    text = f"{'/'.join(map(str, n))} E_test episodes per seed"
+    return text + (f" (the paper: {PAPER_TEST_EPISODES}; not comparable to its numbers)" if n != [PAPER_TEST_EPISODES] else "")
+
+
+def main_table(env: str, s: dict):
+    """(caption, header, rows, index of the first ablation row or None) of tables 1-2."""
+    caption = (
+        f"{ENV_TITLES.get(env, env)}: test performance of each seed's best checkpoint (highest mean E_eval return), "
+        f"{episodes_note(s)}, seeds {', '.join(map(str, s['seeds']))}. Training time: wall clock of training (without "
+        "the final test), minutes, mean over seeds. Reward: mean over seeds of each seed's mean test return ± standard "
+        "deviation over seeds (ddof 1). Episode std: mean over seeds of each seed's standard deviation over test "
+        "episodes (the paper's ± convention). Metrics: mean over seeds of each seed's test aggregate. A row marked "
+        "(k/n seeds) averages only the k seeds found."
+    )
+    header = ["method", "training time (min)", "reward (mean ± std over seeds)", "episode std"]
+    header += [title for _, title, _ in METRICS.get(env, [])]
+    rows, first_ablation = [], None
+    for row in s["rows"]:
+        if row["method"] in ABLATIONS and first_ablation is None:
+            first_ablation = len(rows)
+        cells = [row_label(row), fmt(row["train_time_min"], "{:.2f}"), pm(row["mean"], row["std"]), fmt(row["episode_std"])]
+        cells += [fmt(row["metrics"].get(key), spec) for key, _, spec in METRICS.get(env, [])]
+        rows.append(cells)
+    return caption, header, rows, first_ablation
+
+
+def per_seed_table(env: str, s: dict):
+    caption = (
+        f"{ENV_TITLES.get(env, env)}: per-seed test returns, {episodes_note(s)}. Each cell: mean ± standard deviation "
+        "over that seed's test episodes; (IQM): interquartile mean of the same episodes. Average: mean over seeds of "
+        "the means ± mean over seeds of the standard deviations (the paper's convention), and the mean of the IQMs. "
+        "'—': seed missing."
+    )
+    header = ["method", *(f"seed {seed}" for seed in s["seeds"]), "average"]
+    rows = []
+    for row in s["rows"]:
+        by_seed = row["per_seed"]
+        cells = [pm(by_seed[str(x)]["mean"], by_seed[str(x)]["std"]) if str(x) in by_seed else "—" for x in s["seeds"]]
+        iqms = [fmt(by_seed[str(x)]["iqm"]) if str(x) in by_seed else "—" for x in s["seeds"]]
+        rows.append([row_label(row), *cells, pm(row["mean"], row["episode_std"])])
+        rows.append(["(IQM)", *iqms, fmt(row["iqm"])])
+    return caption, header, rows, None
+
+
+def ci_table(env: str, s: dict, n_boot: int, boot_seed: int):
+    caption = (
+        f"{ENV_TITLES.get(env, env)}: IQM of the test returns (mean over seeds of each seed's IQM, the per-seed table's "
+        f"average) with a 95% stratified-bootstrap confidence interval: {n_boot} resamples (generator seed {boot_seed}), "
+        "each drawing the seeds with replacement and then, within each drawn seed, its episodes with replacement; "
+        "percentile interval. It covers seed-to-seed and episode-to-episode variation: methods whose intervals "
+        "overlap are not clearly different."
+    )
+    header = ["method", "seeds", "episodes", "IQM", "95% CI"]
+    rows = []
+    for row in s["rows"]:
+        ci = f"[{fmt(row['ci_low'])}, {fmt(row['ci_high'])}]" if math.isfinite(row["ci_low"]) else "n/a"
+        rows.append([row_label(row), str(len(row["seeds"])), str(row["episodes"]), fmt(row["iqm"]), ci])
+    return caption, header, rows, None
+
+
+def markdown(caption: str, header: list, rows: list, first_ablation) -> str:
+    lines = [f"*{caption}*", "", "| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]
+    for i, cells in enumerate(rows):
+        if i == first_ablation:
+            lines.append("| *ablations* |" + " |" * (len(header) - 1))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _tex(text: str) -> str:
+    for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#")):
+        text = text.replace(a, b)
+    return text.replace("±", r"$\pm$").replace("—", "--")
+
+
+def latex(caption: str, header: list, rows: list, first_ablation, table_label: str) -> str:
+    cols = "|" + "|".join("c" * len(header)) + "|"
+    lines = [r"\begin{table*}[h!]", rf"\caption{{{_tex(caption)}}}", rf"\label{{{table_label}}}", r"\begin{center}"]
+    lines += [rf"\begin{{tabular}}{{{cols}}}", r"\hline", " & ".join(rf"\textbf{{{_tex(h)}}}" for h in header) + r" \\"]
+    lines.append(r"\hline")
+    for i, cells in enumerate(rows):
+        if i == first_ablation:
+            lines += [rf"\multicolumn{{{len(header)}}}{{|c|}}{{Ablations}} \\", r"\hline"]
+        lines += [" & ".join(_tex(c) for c in cells) + r" \\", r"\hline"]
+    lines += [r"\end{tabular}", r"\end{center}", r"\end{table*}"]
+    return "\n".join(lines) + "\n"
+
+
+# -- figures ----------------------------------------------------------------------------------------------------
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_eval_curves(env: str, s: dict, grid: dict, path: Path) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 5))
+    colors = plt.get_cmap("tab10")
+    for i, row in enumerate(s["rows"]):
+        curves = [{int(st): float(m) for st, m, _ in grid[env][row["method"]][seed]["eval_curve"]} for seed in row["seeds"]]
+        steps, mean, sem, _ = curve_stats([c for c in curves if c])
+        if steps.size == 0:
+            continue
+        color = colors(i % 10)
+        ax.plot(steps, mean, color=color, label=f"{row_label(row)}")
+        ax.fill_between(steps, mean - sem, mean + sem, color=color, alpha=0.2, linewidth=0)
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("mean E_eval return")
+    ax.set_title(f"{ENV_TITLES.get(env, env)}: evaluation during training (mean ± 1 SEM over seeds)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def curriculum_keys(env: str, s: dict, grid: dict) -> dict:
+    """``{method: [prefix, ...]}`` of the curriculum keys that the method's runs log for the env's parameters."""
+    names = envs.param_space(env).names
+    out = {}
+    for row in s["rows"]:
+        keys = set()
+        for seed in row["seeds"]:
+            for _, summary in grid[env][row["method"]][seed]["curriculum_curve"]:
+                keys.update(summary)
+        prefixes = [p for p in CURVE_PREFIXES if any(f"{p}{n}" in keys for n in names)]
+        if prefixes:
+            out[row["method"]] = prefixes
+    return out
+
+
+def plot_curriculum(env: str, s: dict, grid: dict, path: Path) -> bool:
+    """Rows: methods that log bounds or means; columns: parameters. Mean over seeds, ± 1 SEM shaded."""
+    space = envs.param_space(env)
+    keys = curriculum_keys(env, s, grid)
+    if not keys:
+        return False
+    plt = _pyplot()
+    rows = [r for r in s["rows"] if r["method"] in keys]
+    size = (3.6 * space.dim, 2.3 * len(rows) + 0.5)
+    fig, axes = plt.subplots(len(rows), space.dim, figsize=size, squeeze=False, layout="constrained")
+    for i, row in enumerate(rows):
+        runs = [grid[env][row["method"]][seed]["curriculum_curve"] for seed in row["seeds"]]
+        for j, name in enumerate(space.names):
+            ax = axes[i][j]
+            for prefix in keys[row["method"]]:
+                key = f"{prefix}{name}"
+                curves = [{int(st): float(v[key]) for st, v in run if key in v} for run in runs]
+                steps, mean, sem, _ = curve_stats([c for c in curves if c])
+                if steps.size == 0:
+                    continue
+                (line,) = ax.plot(steps, mean, label=prefix.rstrip("_"))
+                ax.fill_between(steps, mean - sem, mean + sem, color=line.get_color(), alpha=0.2, linewidth=0)
+                if prefix == "mu_":  # SPRL: shade mu +- sigma (means over seeds)
+                    sig = [{int(st): float(v[f"sigma_{name}"]) for st, v in run if f"sigma_{name}" in v} for run in runs]
+                    s_steps, s_mean, _, _ = curve_stats([c for c in sig if c])
+                    if s_steps.size == len(steps) and np.array_equal(s_steps, steps):
+                        ax.fill_between(steps, mean - s_mean, mean + s_mean, color=line.get_color(), alpha=0.1, linewidth=0)
+            ax.axhline(space.low[j], color="grey", linestyle="--", linewidth=0.8)
+            ax.axhline(space.high[j], color="grey", linestyle="--", linewidth=0.8)
+            ax.set_title(f"{row_label(row)}: {name}", fontsize=9)
+            ax.tick_params(labelsize=7)
+            if i == len(rows) - 1:
+                ax.set_xlabel("training steps", fontsize=8)
+            if len(keys[row["method"]]) > 1:
+                ax.legend(fontsize=7)
+    fig.suptitle(f"{ENV_TITLES.get(env, env)}: curriculum over training (mean ± 1 SEM over seeds; dashed: the range)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def plot_ci(env: str, s: dict, path: Path) -> None:
+    plt = _pyplot()
+    rows = [r for r in s["rows"] if math.isfinite(r["ci_low"])]
+    fig, ax = plt.subplots(figsize=(7, 0.45 * len(rows) + 1.2))
+    for i, row in enumerate(rows):
+        ax.plot([row["ci_low"], row["ci_high"]], [i, i], color="tab:blue", linewidth=6, alpha=0.5, solid_capstyle="butt")
+        ax.plot([row["iqm"]], [i], "k|", markersize=14)
+    ax.set_yticks(range(len(rows)), [row_label(r) for r in rows], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("IQM of test returns (95% stratified-bootstrap CI)")
+    ax.set_title(ENV_TITLES.get(env, env))
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# -- main -------------------------------------------------------------------------------------------------------
+def _jsonable(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("runs_dir", help="directory searched recursively for results.json files")
+    parser.add_argument("--out", required=True, help="output directory of the tables and figures")
+    parser.add_argument("--env", default=None, help=f"{', '.join(ENVS)} or both (default: every env found)")
+    parser.add_argument("--methods", default=None, help="expected methods (comma list or all): missing ones are flagged")
+    parser.add_argument("--seeds", default=None, help="expected seeds, e.g. 1-5 or 1,2,3: missing ones are flagged")
+    parser.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples of the IQM CI (default 2000)")
+    parser.add_argument("--bootstrap-seed", type=int, default=0, help="generator seed of the bootstrap (default 0)")
+    parser.add_argument("--no-figures", action="store_true", help="tables only")
+    args = parser.parse_args(argv)
+    try:
+        envs_wanted = parse_envs(args.env) if args.env else None
+        methods = parse_methods(args.methods) if args.methods else None
+        seeds = parse_seeds(args.seeds) if args.seeds else None
+        if args.bootstrap < 1:
+            raise UsageError(f"--bootstrap must be >= 1, got {args.bootstrap}")
+        if not Path(args.runs_dir).is_dir():
+            raise UsageError(f"RUNS_DIR {args.runs_dir} is not a directory")
+    except UsageError as e:
+        parser.error(str(e))
+    return args, envs_wanted, methods, seeds
+
+
+def main(argv=None) -> int:
+    args, envs_wanted, methods, seeds = parse_args(sys.argv[1:] if argv is None else argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    warnings: list[str] = []
+    grid = load_runs(Path(args.runs_dir), warnings)
+    summary = build(grid, envs_wanted, methods, seeds, args.bootstrap, args.bootstrap_seed, warnings)
+    for w in warnings:
+        print(f"report: warning: {w}", file=sys.stderr)
+    if not summary:
+        print(f"report: error: no usable results.json below {args.runs_dir}", file=sys.stderr)
+        return 1
+
+    doc = [f"# Results ({args.runs_dir})", ""]
+    if warnings:
+        doc += ["**Warnings** (incomplete or mixed grids are marked in the tables, never averaged silently):", ""]
+        doc += [f"- {w}" for w in warnings] + [""]
+    for env, s in summary.items():
+        title = ENV_TITLES.get(env, env)
+        doc += [f"## {title}", ""]
+        tables = {
+            f"table_{env}": main_table(env, s),
+            f"per_seed_{env}": per_seed_table(env, s),
+            f"iqm_ci_{env}": ci_table(env, s, args.bootstrap, args.bootstrap_seed),
+        }
+        for name, (caption, header, rows, first_ablation) in tables.items():
+            md = markdown(caption, header, rows, first_ablation)
+            (out / f"{name}.md").write_text(md)
+            (out / f"{name}.tex").write_text(latex(caption, header, rows, first_ablation, f"tab:{name}"))
+            doc += [md]
+        if not args.no_figures:
+            plot_ci(env, s, out / f"iqm_ci_{env}.png")
+            plot_eval_curves(env, s, grid, out / f"eval_curves_{env}.png")
+            doc += [f"![IQM CIs, {title}](iqm_ci_{env}.png)", "", f"![Evaluation curves, {title}](eval_curves_{env}.png)", ""]
+            if plot_curriculum(env, s, grid, out / f"curriculum_{env}.png"):
+                doc += [f"![Curriculum, {title}](curriculum_{env}.png)", ""]
+            else:
+                print(f"report: {env}: no curriculum bounds or means logged, no curriculum figure", file=sys.stderr)
+    (out / "report.md").write_text("\n".join(doc))
+    (out / "summary.json").write_text(json.dumps(_jsonable({"warnings": warnings, "envs": summary}), indent=1) + "\n")
+    print(f"report: {', '.join(summary)}: {sum(len(s['rows']) for s in summary.values())} method rows -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

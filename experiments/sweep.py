@@ -1,0 +1,346 @@
+"""Run the paper's grid (methods x envs x seeds) of training scripts, in parallel, resumably.
+
+    python experiments/sweep.py --env both --methods all --seeds 0-4                # the paper's grid, 1M steps each
+    python experiments/sweep.py --env walker --methods reparam,reparam-m --seeds 1,2 --workers 2
+    python experiments/sweep.py --env walker --methods all --seeds 1-5 --dry-run     # print the commands only
+    python experiments/sweep.py --env walker --methods reparam --seeds 1 -- --eval-freq 5000   # flags for the scripts
+
+Every run has its own deterministic directory ``<runs-dir>/<env>__<method>__<seed>`` (the script gets
+``--runs-dir <runs-dir> --run-name <env>__<method>__<seed>``), with the script's stdout and stderr in
+``train.log`` there. Running the same sweep again resumes the grid:
+
+* a run whose ``results.json`` exists is skipped;
+* a run with a ``last.pt`` and no ``results.json`` (killed) continues with ``--resume <dir>/last.pt
+  --total-timesteps N`` (the script then uses the arguments saved in its checkpoint);
+* any other run starts from scratch.
+
+A failing run (non-zero exit, a missing script, or no ``results.json`` at the end) is reported with the tail
+of its log and does not stop the others. At the end a summary table (run, status, wall time) is printed;
+the exit status is 1 if any run failed, 2 for bad arguments, 130 when interrupted (Ctrl-C; killed runs
+resume from their ``last.pt`` next time). Then: ``python experiments/report.py <runs-dir> --out <dir>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# method -> (script, extra flags); "{env}" is replaced by the env name, a dict gives flags per env.
+# The order is the paper's (tables 1-2): baselines, Reparam-R, Reparam, then the ablations.
+METHODS: dict[str, tuple[str, str | dict[str, str]]] = {
+    "vanilla": ("baselines/vanilla.py", "--env {env}"),
+    "random": ("baselines/random_sampling.py", "--env {env}"),
+    "manual": ("baselines/manual.py", "--env {env}"),
+    "sprl": ("baselines/sprl.py", "--env {env}"),
+    "alpgmm": ("baselines/alpgmm.py", "--env {env}"),
+    "frontier": ("baselines/frontier.py", "--env {env}"),
+    "reparam-r": ("baselines/reverse.py", "--env {env}"),  # its results.json says method "reverse"
+    "reparam": ("reparam_ppo_{env}.py", ""),
+    "reparam-m": ("reparam_ppo_{env}.py", "--beta 1.0"),
+    # SPEC §5: Reparam-A is built on the best Reparam of each env: beta 1.0 on CarRacing, 0.0 on the walker.
+    "reparam-a": ("reparam_ppo_{env}.py", {"walker": "--bidirectional", "carracing": "--bidirectional --beta 1.0"}),
+}
+ENVS = ("walker", "carracing")
+DEFAULT_TOTAL_TIMESTEPS = 1_000_000  # the scripts' default (paper: 1M steps)
+LOG_NAME = "train.log"
+TAIL_LINES = 20
+# Set by the sweep itself; after `--` they would contradict the run directory or the resume logic.
+RESERVED_FLAGS = ("--seed", "--runs-dir", "--run-name", "--resume", "--total-timesteps", "--env")
+
+
+class UsageError(Exception):
+    """Bad command-line input: one line, exit code 2."""
+
+
+def parse_seeds(spec: str) -> list[int]:
+    """``"1,2,3"``, ``"1-5"`` or a mix (``"0-2,7"``) -> distinct seeds in the given order."""
+    seeds: list[int] = []
+    for part in spec.split(","):
+        part = part.strip()
+        try:
+            if "-" in part[1:]:  # a range; a leading "-" would be a negative number
+                lo, hi = (int(x) for x in part.split("-", 1))
+                if hi < lo:
+                    raise UsageError(f"--seeds: empty range {part!r} (write low-high)")
+                values = range(lo, hi + 1)
+            else:
+                values = [int(part)]
+        except ValueError:
+            raise UsageError(f"--seeds: cannot read {part!r} in {spec!r}; expected e.g. 1,2,3 or 1-5") from None
+        for s in values:
+            if s < 0:
+                raise UsageError(f"--seeds: seeds must be >= 0, got {s}")
+            if s not in seeds:
+                seeds.append(s)
+    return seeds
+
+
+def parse_methods(spec: str) -> list[str]:
+    if spec.strip() == "all":
+        return list(METHODS)
+    methods = [m.strip() for m in spec.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise UsageError(f"--methods: unknown method(s) {unknown or [spec]}; choose from {', '.join(METHODS)} or 'all'")
+    return list(dict.fromkeys(methods))
+
+
+def parse_envs(spec: str) -> list[str]:
+    if spec == "both":
+        return list(ENVS)
+    if spec not in ENVS:
+        raise UsageError(f"--env must be one of {', '.join(ENVS)}, both; got {spec!r}")
+    return [spec]
+
+
+@dataclass
+class Run:
+    env: str
+    method: str
+    seed: int
+    run_dir: Path
+    cmd: list[str]
+    script: Path
+    action: str  # "start", "resume" or "skip"
+    status: str = "pending"
+    wall_s: float = 0.0
+    note: str = ""
+    tail: list[str] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return self.run_dir.name
+
+
+def script_command(method: str, env: str) -> tuple[Path, list[str]]:
+    """The script of ``method`` on ``env`` (relative to the repo root unless absolute) and its method flags."""
+    script, flags = METHODS[method]
+    if isinstance(flags, dict):
+        flags = flags[env]
+    return Path(script.format(env=env)), shlex.split(flags.format(env=env))
+
+
+def plan(envs: list[str], methods: list[str], seeds: list[int], runs_dir: Path, total: int, extra: list[str]) -> list[Run]:
+    runs = []
+    for env in envs:
+        for seed in seeds:
+            for method in methods:
+                script, flags = script_command(method, env)
+                run_dir = runs_dir / f"{env}__{method}__{seed}"
+                base = [sys.executable, str(script)]
+                if (run_dir / "results.json").exists():
+                    action, cmd = "skip", []
+                elif (run_dir / "last.pt").exists():
+                    # The script continues with the arguments saved in the checkpoint; only the step count is taken.
+                    action, cmd = "resume", [*base, "--resume", str(run_dir / "last.pt"), "--total-timesteps", str(total)]
+                else:
+                    action = "start"
+                    cmd = [*base, *flags, "--seed", str(seed), "--total-timesteps", str(total)]
+                    cmd += ["--runs-dir", str(runs_dir), "--run-name", run_dir.name, *extra]
+                runs.append(Run(env, method, seed, run_dir, cmd, script, action))
+    return runs
+
+
+def script_path(script: Path) -> Path:
+    return script if script.is_absolute() else ROOT / script
+
+
+def log_tail(path: Path, n: int = TAIL_LINES) -> list[str]:
+    try:
+        return path.read_text(errors="replace").splitlines()[-n:]
+    except OSError:
+        return []
+
+
+class Sweep:
+    """Launches runs from a thread pool; every thread waits on its own subprocess."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.procs: set[subprocess.Popen] = set()
+        self.stopping = threading.Event()
+        self.env = {**os.environ, "SDL_VIDEODRIVER": os.environ.get("SDL_VIDEODRIVER", "dummy")}
+        # `python baselines/x.py` must find envs/; one BLAS/OpenMP thread per run: the runs share the cores.
+        self.env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            self.env.setdefault(var, "1")
+
+    def execute(self, run: Run) -> Run:
+        if self.stopping.is_set():
+            run.status = "not started"
+            return run
+        if not script_path(run.script).is_file():
+            run.status, run.note = "failed", f"script {run.script} does not exist (not written yet?)"
+            return run
+        run.run_dir.mkdir(parents=True, exist_ok=True)
+        log_path = run.run_dir / LOG_NAME
+        start = time.monotonic()
+        with open(log_path, "a") as log:
+            log.write(f"# sweep {time.strftime('%Y-%m-%d %H:%M:%S')} ({run.action}): {shlex.join(run.cmd)}\n")
+            log.flush()
+            with self.lock:  # no new process once stop() has begun
+                if self.stopping.is_set():
+                    run.status = "not started"
+                    return run
+                try:
+                    proc = subprocess.Popen(run.cmd, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+                except OSError as e:
+                    run.status, run.note = "failed", f"could not start: {e}"
+                    return run
+                self.procs.add(proc)
+            rc = proc.wait()
+            with self.lock:
+                self.procs.discard(proc)
+        run.wall_s = time.monotonic() - start
+        if rc == 0 and (run.run_dir / "results.json").exists():
+            run.status = "resumed" if run.action == "resume" else "done"
+        elif self.stopping.is_set():
+            run.status, run.note = "interrupted", f"exit code {rc}; continues from its last.pt next time"
+        elif rc != 0:
+            run.status, run.note = "failed", f"exit code {rc}"
+        else:
+            run.status, run.note = "failed", "exit code 0 but no results.json"
+        if run.status == "failed":
+            run.tail = log_tail(log_path)
+        return run
+
+    def stop(self) -> None:
+        """Start nothing new; interrupt the running scripts (SIGINT: they exit cleanly, last.pt stays), then kill."""
+        with self.lock:
+            self.stopping.set()
+            procs = list(self.procs)
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def format_wall(seconds: float) -> str:
+    if seconds <= 0:
+        return "-"
+    m, s = divmod(seconds, 60)
+    h, m = divmod(int(m), 60)
+    return f"{h}:{m:02d}:{s:04.1f}" if h else f"{m}:{s:04.1f}"
+
+
+def print_summary(runs: list[Run]) -> None:
+    width = max([len("run"), *(len(r.name) for r in runs)])
+    print(f"\n{'run':<{width}}  {'status':<11}  {'wall':>9}  note")
+    for r in runs:
+        print(f"{r.name:<{width}}  {r.status:<11}  {format_wall(r.wall_s):>9}  {r.note}")
+    counts: dict[str, int] = {}
+    for r in runs:
+        counts[r.status] = counts.get(r.status, 0) + 1
+    print("total: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+
+
+def skip_note(run: Run, total: int) -> str:
+    try:
+        done = json.loads((run.run_dir / "results.json").read_text())["args"]["total_timesteps"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
+    return "" if done == total else f"results.json has --total-timesteps {done}, not {total}"
+
+
+def parse_args(argv: list[str]):
+    if "--" in argv:
+        i = argv.index("--")
+        argv, extra = argv[:i], argv[i + 1 :]
+    else:
+        extra = []
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0], epilog="Flags after `--` go to every training script of the sweep."
+    )
+    parser.add_argument("--env", default="both", help="walker, carracing or both (default: both)")
+    parser.add_argument("--methods", default="all", help=f"comma list of {', '.join(METHODS)}, or all (default)")
+    parser.add_argument("--seeds", default="0-4", help="seeds, e.g. 1,2,3,4,5 or 1-5 (default: 0-4, the paper's five)")
+    parser.add_argument("--total-timesteps", type=int, default=DEFAULT_TOTAL_TIMESTEPS, help="steps per run (default: 1M)")
+    parser.add_argument(
+        "--workers", type=int, default=max(1, (os.cpu_count() or 1) // 2), help="parallel runs (default: one per 2 cores)"
+    )
+    parser.add_argument("--runs-dir", default="runs/sweep", help="directory of the run directories (default: runs/sweep)")
+    parser.add_argument("--dry-run", action="store_true", help="print the commands and exit")
+    args = parser.parse_args(argv)
+    try:
+        envs, methods, seeds = parse_envs(args.env), parse_methods(args.methods), parse_seeds(args.seeds)
+        if args.total_timesteps <= 0:
+            raise UsageError(f"--total-timesteps must be > 0, got {args.total_timesteps}")
+        if args.workers <= 0:
+            raise UsageError(f"--workers must be > 0, got {args.workers}")
+        for flag in extra:
+            if flag.split("=", 1)[0] in RESERVED_FLAGS or flag.split("=", 1)[0].replace("_", "-") in RESERVED_FLAGS:
+                raise UsageError(f"{flag} after `--`: the sweep sets it (use the sweep's own --seeds/--total-timesteps/...)")
+    except UsageError as e:
+        parser.error(str(e))
+    return args, envs, methods, seeds, extra
+
+
+def main(argv: list[str] | None = None) -> int:
+    args, envs, methods, seeds, extra = parse_args(sys.argv[1:] if argv is None else argv)
+    runs_dir = Path(args.runs_dir).resolve()
+    runs = plan(envs, methods, seeds, runs_dir, args.total_timesteps, extra)
+    todo = [r for r in runs if r.action != "skip"]
+    for r in runs:
+        if r.action == "skip":
+            r.status, r.note = "skipped", skip_note(r, args.total_timesteps) or "results.json exists"
+    print(f"sweep: {len(runs)} runs ({len(todo)} to run, {len(runs) - len(todo)} done) in {runs_dir}, {args.workers} workers")
+    if args.dry_run:
+        print(f"# commands (run from {ROOT}):")
+        for r in runs:
+            if r.action == "skip":
+                print(f"# {r.name}: results.json exists, skipped")
+            else:
+                missing = "" if script_path(r.script).is_file() else f"  # {r.script} does not exist yet"
+                print(shlex.join(r.cmd) + missing)
+        return 0
+
+    sweep = Sweep()
+    pool = ThreadPoolExecutor(max_workers=args.workers)
+    finished = 0
+    try:
+        futures = [pool.submit(sweep.execute, r) for r in todo]
+        for future in as_completed(futures):
+            r = future.result()
+            finished += 1
+            print(f"[{finished}/{len(todo)}] {r.name}: {r.status} {format_wall(r.wall_s)} {r.note}".rstrip(), flush=True)
+            if r.status == "failed" and r.tail:
+                print("\n".join(f"    | {line}" for line in r.tail), flush=True)
+    except KeyboardInterrupt:
+        print("sweep: interrupted, stopping the running scripts ...", file=sys.stderr, flush=True)
+        sweep.stop()
+        pool.shutdown(wait=True, cancel_futures=True)
+        for r in todo:
+            if r.status == "pending":
+                r.status = "not started"
+        print_summary(runs)
+        return 130
+    pool.shutdown()
+    print_summary(runs)
+    failed = [r for r in runs if r.status == "failed"]
+    if failed:
+        print(f"sweep: {len(failed)} run(s) failed: " + ", ".join(r.name for r in failed), file=sys.stderr)
+        for r in failed:
+            print(f"  {r.name}: {r.note}; log: {r.run_dir / LOG_NAME}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

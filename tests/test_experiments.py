@@ -1,0 +1,248 @@
+"""experiments/report.py on synthetic results.json files with known numbers; experiments/sweep.py on a tiny grid."""
+
+import json
+import shutil
+import sys
+
+import numpy as np
+import pytest
+
+import envs
+from tests.helpers import ENV, ROOT, load_script
+
+report = load_script(ROOT / "experiments" / "report.py")
+sweep = load_script(ROOT / "experiments" / "sweep.py")
+
+# -- report -----------------------------------------------------------------------------------------------------
+# Walker, 8 test episodes per seed. Reparam: seeds 1, 2, 3 with returns BASE + 10 * (seed - 1); Vanilla: seeds 1, 2
+# (seed 3 missing) with returns BASE - 300 + 10 * (seed - 1).
+BASE = [10.0, 100.0, 104.0, 106.0, 108.0, 110.0, 112.0, 500.0]
+# mean(BASE) = 1150 / 8 = 143.75; IQM(BASE) = mean(104, 106, 108, 110) = 107 (int(8/4) = 2 dropped at each end);
+# std(BASE) (ddof 0) = sqrt(mean((x - 143.75)^2)) -- computed below with numpy, shifts leave it unchanged.
+
+
+def episode(ret, seed, walking_steps):
+    return {
+        "return": ret,
+        "length": 1600,
+        "terminated": False,
+        "truncated": True,
+        "params": [2.5, 0.0, 0.0],
+        "seed": seed,
+        "failure": "none",
+        "pits": 2,
+        "pits_encountered": 2,
+        "pit_falls": 1 if ret < 100 else 0,  # 1 episode of BASE (10) -> pit-fall ratio 1 / 16 = 0.0625
+        "walking_steps": walking_steps,
+        "distance": 10.0,
+    }
+
+
+def write_run(root, method, seed, shift, train_time_s, steps=(1000, 2000, 3000), upper=True):
+    records = [episode(r + shift, 100 + i, 10 * seed) for i, r in enumerate(BASE)]
+    eval_curve = [(s, shift + s / 100, 1.0) for s in steps]
+    bounds = lambda s: {"upper_f": 2.1 + s * 1e-5, "upper_rho": 0.02 + s * 1e-6, "upper_s": 0.001, "grad_f": -0.1}
+    curriculum = [(s, bounds(s)) for s in steps] if upper else []  # Reparam-like bounds growing with the step
+    return envs.write_results(
+        root / f"walker__{method}__{seed}" / "results.json",
+        args={"total_timesteps": 3000, "seed": seed},
+        env="walker",
+        method=method,
+        seed=seed,
+        train_time_s=train_time_s,
+        eval_curve=eval_curve,
+        curriculum_curve=curriculum,
+        best_step=steps[-1],
+        test=envs.aggregate(records, "walker"),
+        test_episodes=records,
+        commit="synthetic",
+    )
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    for seed, t in ((1, 60.0), (2, 120.0), (3, 180.0)):
+        write_run(root, "reparam", seed, 10.0 * (seed - 1), t)
+    for seed in (1, 2):
+        write_run(root, "vanilla", seed, -300.0 + 10.0 * (seed - 1), 30.0, upper=False)
+    return root
+
+
+def run_report(root, out, *extra):
+    assert report.main([str(root), "--out", str(out), "--bootstrap", "500", *extra]) == 0
+    return json.loads((out / "summary.json").read_text())
+
+
+def md_row(path, first_cell):
+    for line in path.read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells[0] == first_cell:
+            return cells
+    raise AssertionError(f"no row {first_cell!r} in {path}:\n{path.read_text()}")
+
+
+def test_report_numbers(synthetic, tmp_path, capsys):
+    summary = run_report(synthetic, tmp_path)
+    s = summary["envs"]["walker"]
+    assert s["methods"] == ["vanilla", "reparam"] and s["seeds"] == [1, 2, 3]  # the paper's order
+    rows = {r["method"]: r for r in s["rows"]}
+    std = float(np.std(BASE))
+    rep, van = rows["reparam"], rows["vanilla"]
+    # Reparam: seed means 143.75, 153.75, 163.75 -> 153.75 +- 10 (ddof 1); IQMs 107, 117, 127 -> 117
+    assert rep["mean"] == pytest.approx(153.75) and rep["std"] == pytest.approx(10.0)
+    assert rep["iqm"] == pytest.approx(117.0) and rep["episode_std"] == pytest.approx(std)
+    assert rep["train_time_min"] == pytest.approx(2.0)  # (60 + 120 + 180) / 3 s
+    assert rep["metrics"]["walking_steps"] == pytest.approx(20.0)  # 10 * seed, mean over seeds 1-3
+    assert rep["metrics"]["pit_fall_ratio"] == pytest.approx(1 / 16)
+    # Vanilla: seed means -156.25, -146.25 -> -151.25 +- sqrt(50) = 7.07; IQMs -193, -183 -> -188; seed 3 missing
+    assert van["mean"] == pytest.approx(-151.25) and van["std"] == pytest.approx(50**0.5)
+    assert van["iqm"] == pytest.approx(-188.0) and van["missing_seeds"] == [3] and van["seeds"] == [1, 2]
+    # the bootstrap interval holds the point estimate, and the clearly better method's interval lies above
+    assert rep["ci_low"] <= rep["iqm"] <= rep["ci_high"] and van["ci_low"] <= van["iqm"] <= van["ci_high"]
+    assert rep["ci_low"] > van["ci_high"]
+
+    # the tables as written
+    table = md_row(tmp_path / "table_walker.md", "Reparam")
+    assert table[1:5] == ["2.00", "153.8 ± 10.0", f"{std:.1f}", "0.0625"]
+    assert table[-1] == "20.0"
+    assert md_row(tmp_path / "table_walker.md", "Vanilla (2/3 seeds)")[2] == "-151.2 ± 7.1"
+    per_seed = md_row(tmp_path / "per_seed_walker.md", "Vanilla (2/3 seeds)")
+    assert per_seed[1:] == [f"-156.2 ± {std:.1f}", f"-146.2 ± {std:.1f}", "—", f"-151.2 ± {std:.1f}"]
+    lines = (tmp_path / "per_seed_walker.md").read_text().splitlines()
+    iqm_rows = [line for line in lines if line.startswith("| (IQM)")]
+    assert [c.strip() for c in iqm_rows[1].strip("|").split("|")] == ["(IQM)", "107.0", "117.0", "127.0", "117.0"]
+    ci = md_row(tmp_path / "iqm_ci_walker.md", "Reparam")
+    assert ci[1:4] == ["3", "24", "117.0"] and ci[4].startswith("[")
+    assert "(ddof 1)" in (tmp_path / "table_walker.md").read_text()  # the convention is in the caption
+    tex = (tmp_path / "table_walker.tex").read_text()
+    assert r"153.8 $\pm$ 10.0" in tex and r"\begin{tabular}" in tex
+
+    # the missing seed is a warning, in the output and in report.md
+    err = capsys.readouterr().err
+    assert "walker/vanilla: 2/3 seeds, missing seed(s) [3]" in err
+    assert "missing seed(s) [3]" in (tmp_path / "report.md").read_text()
+    for name in ("eval_curves_walker.png", "curriculum_walker.png", "iqm_ci_walker.png"):
+        assert (tmp_path / name).stat().st_size > 1000, name
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_expected_grid_and_aliases(synthetic, tmp_path, capsys):
+    # "reverse" (the baseline's own name) is the paper's Reparam-R; --methods/--seeds flag what is not there at all
+    root = tmp_path / "runs"
+    shutil.copytree(synthetic, root / "sweep")
+    write_run(root / "elsewhere", "reverse", 1, 0.0, 60.0)
+    tmp_path = tmp_path / "out"
+    summary = run_report(root, tmp_path, "--methods", "reparam,reparam-r,sprl", "--seeds", "1-4", "--no-figures")
+    rows = {r["method"]: r for r in summary["envs"]["walker"]["rows"]}
+    assert list(rows) == ["sprl", "reparam-r", "reparam"]  # the paper's order; vanilla is outside --methods
+    assert rows["sprl"]["seeds"] == [] and rows["reparam-r"]["seeds"] == [1] and rows["reparam"]["missing_seeds"] == [4]
+    assert md_row(tmp_path / "table_walker.md", "SPRL (no runs, 0/4 seeds)")[2] == "n/a"
+    assert md_row(tmp_path / "table_walker.md", "Reparam-R (1/4 seeds)")
+    err = capsys.readouterr().err
+    assert "outside --methods: vanilla" in err and "walker/sprl: 0/4 seeds" in err
+    assert not list(tmp_path.glob("*.png"))
+
+
+def test_bootstrap_matches_iqm():
+    rng = np.random.default_rng(1)
+    seeds = [rng.normal(m, 5.0, size=40) for m in (0.0, 3.0, 6.0)]
+    point, low, high = report.bootstrap_iqm(seeds, n_boot=300, rng=np.random.default_rng(0))
+    assert point == pytest.approx(np.mean([envs.iqm(x) for x in seeds]))
+    assert low < point < high
+    again = report.bootstrap_iqm(seeds, n_boot=300, rng=np.random.default_rng(0))
+    assert again == (point, low, high)  # a fixed generator seed: the same interval
+    assert report._iqm_rows(np.stack(seeds))[1] == pytest.approx(envs.iqm(seeds[1]))
+
+
+def test_report_bad_input(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        report.main([str(tmp_path), "--out", str(tmp_path / "o"), "--methods", "reparam,nope"])
+    assert e.value.code == 2 and "unknown method(s) ['nope']" in capsys.readouterr().err
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "o")]) == 1  # no results.json at all
+    assert "no usable results.json" in capsys.readouterr().err
+
+
+def test_report_and_sweep_agree_on_methods():
+    assert list(report.LABELS) == list(sweep.METHODS)
+
+
+# -- sweep ------------------------------------------------------------------------------------------------------
+TINY = ["--total-timesteps", "1000", "--", "--eval-freq", "1000", "--eval-episodes", "1", "--test-episodes", "1"]
+TINY += ["--max-episode-steps", "50"]
+
+
+@pytest.fixture
+def sweep_env(monkeypatch):
+    for key, value in ENV.items():
+        monkeypatch.setenv(key, value)
+
+
+def test_sweep_runs_skips_and_resumes(tmp_path, capsys, sweep_env):
+    grid = ["--env", "walker", "--methods", "reparam,reparam-m", "--seeds", "1-2", "--workers", "2"]
+    base = [*grid, "--runs-dir", str(tmp_path)]
+    assert sweep.main([*base, *TINY]) == 0
+    out = capsys.readouterr().out
+    for method in ("reparam", "reparam-m"):
+        for seed in (1, 2):
+            run = tmp_path / f"walker__{method}__{seed}"
+            results = envs.read_results(run / "results.json")
+            assert results["method"] == method and results["seed"] == seed
+            assert results["args"]["eval_episodes"] == 1  # the flags after `--` reached the script
+            assert results["args"]["beta"] == (1.0 if method == "reparam-m" else 0.0)  # and the method's own flags
+            assert "test on 1 E_test episodes" in (run / "train.log").read_text()
+    assert out.count(": done") == 4
+
+    # a second call skips everything; a run killed after its checkpoint (last.pt, no results.json) is resumed
+    (tmp_path / "walker__reparam-m__2" / "results.json").unlink()
+    assert sweep.main([*base, "--dry-run", *TINY]) == 0
+    dry = capsys.readouterr().out
+    assert "3 done" in dry and f"--resume {tmp_path / 'walker__reparam-m__2' / 'last.pt'} --total-timesteps 1000" in dry
+    assert sweep.main([*base, *TINY]) == 0
+    out = capsys.readouterr().out
+    assert "walker__reparam-m__2: resumed" in out and "total: 3 skipped, 1 resumed" in out
+    assert "resumed" in (tmp_path / "walker__reparam-m__2" / "train.log").read_text()
+    assert (tmp_path / "walker__reparam-m__2" / "results.json").exists()
+
+
+def test_sweep_failure_does_not_stop_the_rest(tmp_path, capsys, monkeypatch, sweep_env):
+    failing = tmp_path / "fail.py"
+    failing.write_text("import sys\nprint('boom: bad things')\nsys.exit(1)\n")
+    monkeypatch.setitem(sweep.METHODS, "reparam-m", (str(failing), ""))
+    monkeypatch.setitem(sweep.METHODS, "vanilla", ("baselines/not_written_yet.py", "--env {env}"))
+    argv = ["--env", "walker", "--methods", "vanilla,reparam-m,reparam", "--seeds", "1", "--workers", "1"]
+    assert sweep.main([*argv, "--runs-dir", str(tmp_path / "runs"), *TINY]) == 1
+    captured = capsys.readouterr()
+    assert "| boom: bad things" in captured.out  # the tail of the failing run's log
+    assert "not_written_yet.py does not exist" in captured.out
+    assert "walker__reparam__1: done" in captured.out
+    assert "2 run(s) failed" in captured.err
+    assert envs.read_results(tmp_path / "runs" / "walker__reparam__1" / "results.json")["method"] == "reparam"
+    summary = [line for line in captured.out.splitlines() if line.startswith("walker__")]
+    assert [line.split()[1] for line in summary[-3:]] == ["failed", "failed", "done"]
+
+
+def test_sweep_dry_run_and_bad_input(tmp_path, capsys):
+    argv = ["--env", "both", "--methods", "all", "--seeds", "1,3", "--runs-dir", str(tmp_path), "--dry-run"]
+    assert sweep.main([*argv, "--", "--eval-freq", "5000"]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith(sys.executable)]
+    assert len(lines) == 2 * 10 * 2
+    assert not list(tmp_path.iterdir())  # nothing created
+    a = next(line for line in lines if "carracing__reparam-a__3" in line)
+    assert "reparam_ppo_carracing.py --bidirectional --beta 1.0 --seed 3 --total-timesteps 1000000" in a
+    assert a.endswith("--eval-freq 5000")
+    w = next(line for line in lines if "walker__reparam-a__1" in line)
+    assert "--bidirectional --seed 1" in w and "--beta" not in w
+    assert "baselines/reverse.py --env walker" in next(line for line in lines if "walker__reparam-r__1" in line)
+    assert sweep.parse_seeds("1-3,7,2") == [1, 2, 3, 7]
+    for bad, message in (
+        (["--methods", "reparam,foo"], "unknown method(s) ['foo']"),
+        (["--seeds", "5-1"], "empty range"),
+        (["--seeds", "x"], "cannot read 'x'"),
+        (["--env", "mars"], "--env must be one of"),
+        (["--workers", "0"], "--workers must be > 0"),
+        (["--", "--seed", "3"], "the sweep sets it"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            sweep.main(["--dry-run", *bad])
+        assert e.value.code == 2 and message in capsys.readouterr().err, bad
