@@ -1,0 +1,853 @@
+# ALP-GMM (absolute learning progress + GMM, Portelas et al. 2019) + PPO on --env carracing|walker. See README "Baselines".
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from typing import Literal, Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.optim as optim
+import tyro
+from torch.distributions.normal import Normal
+from torch.utils.tensorboard import SummaryWriter
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # `python baselines/x.py`: envs/ is one up
+import envs  # noqa: E402
+
+
+def env_name(args):
+    """The benchmark this script trains on (the baselines take it from --env)."""
+    return args.env
+
+
+# the defaults that depend on --env (SPEC §4, paper tables 3-4): each fills the Args field of that name left at None
+ENV_DEFAULTS = {
+    "carracing": {"env_id": "CarRacingObstacles-v0", "learning_rate": 5e-4, "async_envs": True, "torch_threads": 2},
+    "walker": {"env_id": "BipedalWalkerTerrain-v0", "learning_rate": 3e-4, "async_envs": False, "torch_threads": 1},
+}
+
+
+def fill_defaults(args):
+    """The defaults that depend on the env: every env-dependent field left at None takes its --env value."""
+    if args.env not in ENV_DEFAULTS:  # tyro rejects it on the command line; this is for Args built in Python
+        raise UsageError(f"--env must be one of {sorted(ENV_DEFAULTS)}, got {args.env!r}")
+    return replace(args, **{k: v for k, v in ENV_DEFAULTS[args.env].items() if getattr(args, k) is None})
+
+
+@dataclass
+class Args:
+    env: Literal["carracing", "walker"]
+    """the benchmark: carracing (CarRacingObstacles-v0, psi = (kappa, p)) or walker (BipedalWalkerTerrain-v0,
+    psi = (f, rho, s)); also required with --resume, where the saved run's env is used"""
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, cuda will be used when available"""
+    torch_threads: Optional[int] = None
+    """torch CPU threads (default: carracing 2, measured: the Nature-CNN update takes 3.8 s with 2 threads, 8.5 s with 1;
+    walker 1, measured: the 64-64 MLP update is no faster with 2, and 19x slower when a core is busy)"""
+    capture_video: bool = False
+    """if toggled, the first E_eval episode of every evaluation is saved as a GIF under `runs/{run_name}/videos`"""
+    runs_dir: str = "runs"
+    """directory of the runs (TensorBoard events, checkpoints, results.json)"""
+    run_name: Optional[str] = None
+    """name of the run directory (default: `{env}__{method}__{seed}__{timestamp}`)"""
+    resume: Optional[str] = None
+    """continue the run saved in this `last.pt` (its saved arguments are used; only --total-timesteps is taken from
+    the command line)"""
+
+    # Algorithm specific arguments
+    env_id: Optional[str] = None
+    """the id of the environment (default: carracing CarRacingObstacles-v0, walker BipedalWalkerTerrain-v0)"""
+    total_timesteps: int = 1_000_000
+    """total timesteps of the experiments"""
+    learning_rate: Optional[float] = None
+    """the learning rate of the optimizer (default: carracing 5e-4, walker 3e-4; paper tables 3-4)"""
+    num_envs: int = 4
+    """the number of parallel game environments"""
+    num_steps: int = 250
+    """the number of steps to run in each environment per policy rollout (4 x 250 = the paper's 1000 per update)"""
+    async_envs: Optional[bool] = None
+    """True: the envs run in subprocesses (AsyncVectorEnv); False: SyncVectorEnv (default: carracing True, a CarRacing
+    step (~0.6 ms of rendering) is worth spreading over the cores; walker False, a walker step (~0.15 ms) is cheaper
+    than the inter-process round trip, so SyncVectorEnv is faster there (README: Performance))"""
+    max_episode_steps: Optional[int] = None
+    """override the env's time limit (carracing 1000, walker 1600); for smoke tests only"""
+    anneal_lr: bool = False
+    """toggle learning rate annealing for policy and value networks (off: SB3's constant rate)"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.95
+    """the lambda for the general advantage estimation"""
+    num_minibatches: int = 16
+    """the number of mini-batches (1000 samples / 16 = SB3's batch size 64, rounded)"""
+    update_epochs: int = 10
+    """the K epochs to update the policy"""
+    norm_adv: bool = True
+    """toggles advantages normalization (per minibatch)"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: bool = False
+    """toggles whether or not to use a clipped loss for the value function (SB3 default: off)"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy"""
+    vf_coef: float = 0.5
+    """coefficient of the value function"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the gradient clipping"""
+    target_kl: Optional[float] = None
+    """the target KL divergence threshold"""
+
+    # Curriculum arguments (ALP-GMM, Portelas et al. 2019: SPEC §5)
+    fit_rate: int = 100
+    """episodes between GMM fits; also the number of (task, ALP) points fitted and of uniform bootstrap episodes"""
+    random_fraction: float = 0.2
+    """probability that a training episode gets a uniform task instead of one from the GMM"""
+    min_components: int = 2
+    """the smallest number of GMM components tried at every fit"""
+    max_components: int = 10
+    """the largest number of GMM components tried (k = min..max, inclusive); the fit with the lowest AIC is kept"""
+
+    # Evaluation and bookkeeping
+    eval_freq: int = 10_000
+    """evaluate on E_eval every this many steps (and at the end)"""
+    eval_episodes: int = 10
+    """the number of E_eval pairs per evaluation (the first k of envs.eval_set)"""
+    test_episodes: int = 500
+    """the number of E_test pairs of the final test of best.pt (the first k of envs.test_set)"""
+    eval_envs: int = 4
+    """the number of parallel envs in evaluation and test"""
+    checkpoint_freq: int = 10
+    """write last.pt every this many updates"""
+
+    # to be filled in runtime
+    batch_size: int = 0
+    """the batch size (computed in runtime)"""
+    minibatch_size: int = 0
+    """the mini-batch size (computed in runtime)"""
+    num_iterations: int = 0
+    """the number of iterations (computed in runtime)"""
+
+
+# === shared block 1: identical in every training script (tests/test_consistency.py) ===
+class UsageError(Exception):
+    """Bad arguments or an unreadable checkpoint: reported as one line, exit code 2."""
+
+
+def check_args(args):
+    """Reject impossible settings with one clear line instead of a traceback deep in the loop."""
+    name, batch_size = env_name(args), args.num_envs * args.num_steps
+    n_eval, n_test = len(envs.eval_set(name)), len(envs.test_set(name))
+    positive = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "learning_rate", "clip_coef"]
+    positive += ["max_grad_norm", "eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq"]
+    checks = [(f"--{n} must be > 0", getattr(args, n) > 0, getattr(args, n)) for n in [*positive, "torch_threads"]]
+    checks += [(f"--{n} must be in (0, 1]", 0 < getattr(args, n) <= 1, getattr(args, n)) for n in ["gamma", "gae_lambda"]]
+    checks += [(f"--{n} must be >= 0", getattr(args, n) >= 0, getattr(args, n)) for n in ["ent_coef", "vf_coef"]]
+    limit = args.max_episode_steps
+    checks += [
+        (
+            f"--num-minibatches must be <= the batch size {batch_size}",
+            args.num_minibatches <= batch_size,
+            args.num_minibatches,
+        ),
+        ("--max-episode-steps must be > 0", limit is None or limit > 0, limit),
+        (f"--eval-episodes must be <= {n_eval}", args.eval_episodes <= n_eval, args.eval_episodes),
+        (f"--test-episodes must be <= {n_test}", args.test_episodes <= n_test, args.test_episodes),
+    ]
+    try:  # the curriculum's checks; a parameter space's own message names the parameter and its range
+        checks += curriculum_checks(args, batch_size)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    for message, ok, value in checks:
+        if not ok:
+            raise UsageError(f"{message.replace('_', '-')}, got {value}")
+
+
+def make_env(env_id, max_episode_steps):
+    def thunk():
+        env = gym.make(env_id, **({} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}))
+        env = gym.wrappers.RecordEpisodeStatistics(env)
+        return envs.EpisodeReplay(env)  # records (seed, psi, actions): a resumed run continues exactly
+
+    return thunk
+
+
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+# === end of shared block 1 ===
+
+
+class MLPAgent(nn.Module):
+    """MLP actor-critic on concat(x, psi); psi is a separate input so that V(x, psi) is differentiable in psi."""
+
+    def __init__(self, obs_space, action_space):
+        super().__init__()
+        in_dim, act_dim = obs_space["state"].shape[0] + obs_space["params"].shape[0], action_space.shape[0]
+        self.critic = nn.Sequential(
+            layer_init(nn.Linear(in_dim, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, 1), std=1.0),
+        )
+        self.actor_mean = nn.Sequential(
+            layer_init(nn.Linear(in_dim, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, act_dim), std=0.01),
+        )
+        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def get_value(self, x, psi):
+        return self.critic(torch.cat([x, psi], 1))
+
+    def get_action_and_value(self, x, psi, action=None):
+        h = torch.cat([x, psi], 1)
+        action_mean = self.actor_mean(h)
+        # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
+        probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(h)
+
+    def act(self, x, psi):
+        """The deterministic policy (mean action) used in evaluation."""
+        return self.actor_mean(torch.cat([x, psi], 1))
+
+
+class CNNAgent(nn.Module):
+    """Multi-input actor-critic (paper §3.1): a Nature CNN on the image and a small MLP on psi, concatenated, then
+    actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi."""
+
+    def __init__(self, obs_space, action_space):
+        super().__init__()
+        h, w, c = obs_space["image"].shape
+        psi_dim, act_dim = obs_space["params"].shape[0], action_space.shape[0]
+        self.cnn = nn.Sequential(
+            layer_init(nn.Conv2d(c, 32, 8, stride=4)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(32, 64, 4, stride=2)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(64, 64, 3, stride=1)),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            n_flat = self.cnn(torch.zeros(1, c, h, w)).shape[1]  # 64 x 8 x 8 for 96 x 96 images
+        self.cnn.append(layer_init(nn.Linear(n_flat, 512)))
+        self.cnn.append(nn.ReLU())
+        self.psi_mlp = nn.Sequential(layer_init(nn.Linear(psi_dim, 64)), nn.Tanh(), layer_init(nn.Linear(64, 64)), nn.Tanh())
+        self.actor_mean = layer_init(nn.Linear(512 + 64, act_dim), std=0.01)
+        self.critic = layer_init(nn.Linear(512 + 64, 1), std=1.0)
+        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def features(self, x, psi):
+        """x: uint8 images (N, 96, 96, 3), scaled to [0, 1] here so that the buffer stays uint8."""
+        return torch.cat([self.cnn(x.permute(0, 3, 1, 2).float() / 255.0), self.psi_mlp(psi)], 1)
+
+    def get_value(self, x, psi):
+        return self.critic(self.features(x, psi))
+
+    def get_action_and_value(self, x, psi, action=None):
+        h = self.features(x, psi)
+        action_mean = self.actor_mean(h)
+        # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
+        probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(h)
+
+    def act(self, x, psi):
+        """The deterministic policy (mean action) used in evaluation."""
+        return self.actor_mean(self.features(x, psi))
+
+
+def make_agent(args, obs_space, action_space):
+    """The walker's MLP or CarRacing's multi-input CNN, as in reparam_ppo_walker.py / reparam_ppo_carracing.py."""
+    return (CNNAgent if args.env == "carracing" else MLPAgent)(obs_space, action_space)
+
+
+# === the curriculum: ALP-GMM (Portelas et al. 2019; SPEC §5) ===
+def method_name(args):
+    return "alpgmm"
+
+
+def curriculum_checks(args, batch_size):
+    """(message, ok, value) for the curriculum's arguments; `check_args` reports the first failure."""
+    return [
+        ("--fit_rate must be > 0", args.fit_rate > 0, args.fit_rate),
+        ("--random_fraction must be in [0, 1]", 0 <= args.random_fraction <= 1, args.random_fraction),
+        ("--min_components must be > 0", args.min_components > 0, args.min_components),
+        ("--max_components must be >= --min-components", args.max_components >= args.min_components, args.max_components),
+    ]
+
+
+def empirical_alp(tasks, returns, task, episodic_return, min_history=5):
+    """ALP = |r - r_nn| (Portelas et al. 2019), r_nn the return of the nearest previous task (brute force); 0 while
+    at most min_history tasks are stored."""
+    if len(tasks) <= min_history:
+        return 0.0
+    return abs(episodic_return - returns[np.argmin(((tasks - task) ** 2).sum(1))])
+
+
+def kmeans_pp(X, k, rng, iterations=10):
+    """k-means with k-means++ seeding (Arthur & Vassilvitskii 2007: each next centre drawn with probability
+    proportional to D(x)^2, the squared distance to the nearest centre chosen so far); hard responsibilities (n, k)."""
+    centres = X[rng.integers(len(X))][None]
+    for _ in range(1, k):
+        d2 = ((X[:, None] - centres[None]) ** 2).sum(-1).min(1)
+        p = d2 / d2.sum() if d2.sum() > 0 else None  # all points equal: any point
+        centres = np.vstack([centres, X[rng.choice(len(X), p=p)]])
+    for _ in range(iterations):  # Lloyd's steps: assign to the nearest centre, move the centres to the means
+        labels = ((X[:, None] - centres[None]) ** 2).sum(-1).argmin(1)
+        centres = np.array([X[labels == j].mean(0) if (labels == j).any() else centres[j] for j in range(k)])
+    return np.eye(k)[((X[:, None] - centres[None]) ** 2).sum(-1).argmin(1)]
+
+
+def gmm_m_step(X, resp, reg=1e-6):
+    """M step (Bishop, PRML eqs. 9.24-9.27): N_k = sum_n r_nk, mu_k = sum_n r_nk x_n / N_k,
+    Sigma_k = sum_n r_nk (x_n - mu_k)(x_n - mu_k)^T / N_k + reg I, pi_k = N_k / N."""
+    resp = resp + 1e-10  # an empty component takes the moments of all the data (weight ~0) instead of 0 / 0
+    nk = resp.sum(0)
+    means = resp.T @ X / nk[:, None]
+    diff = X[None] - means[:, None]  # (k, n, D)
+    covs = np.einsum("kn,kni,knj->kij", resp.T, diff, diff) / nk[:, None, None] + reg * np.eye(X.shape[1])
+    return {"weights": nk / nk.sum(), "means": means, "covs": covs}
+
+
+def gmm_log_joint(X, gmm):
+    """log(pi_k N(x_n | mu_k, Sigma_k)) for every point and component, (n, k), through Cholesky factors."""
+    out = []
+    for w, mu, cov in zip(gmm["weights"], gmm["means"], gmm["covs"]):
+        L = np.linalg.cholesky(cov)
+        y = np.linalg.solve(L, (X - mu).T)  # L y = x - mu: the Mahalanobis distance is |y|^2
+        out.append(np.log(w) - 0.5 * (y**2).sum(0) - np.log(np.diag(L)).sum() - 0.5 * len(mu) * math.log(2 * math.pi))
+    return np.stack(out, 1)
+
+
+def gmm_e_step(X, gmm):
+    """E step (PRML eq. 9.23): r_nk = pi_k N(x_n | k) / sum_j pi_j N(x_n | j), in log space (log-sum-exp);
+    also the mean log-likelihood (eq. 9.28 / N)."""
+    log_joint = gmm_log_joint(X, gmm)
+    top = log_joint.max(1, keepdims=True)
+    log_px = top[:, 0] + np.log(np.exp(log_joint - top).sum(1))
+    return np.exp(log_joint - log_px[:, None]), float(log_px.mean())
+
+
+def fit_gmm(X, k, rng, reg=1e-6, tol=1e-3, max_iter=100):
+    """EM for a full-covariance GMM (PRML §9.2.2) from a k-means++ start, until the mean log-likelihood changes by
+    less than tol; adds the final log-likelihood and the AIC = -2 log L + 2 n_params
+    (n_params = k D(D+1)/2 + k D + k - 1: covariances, means, weights)."""
+    gmm, previous = gmm_m_step(X, kmeans_pp(X, k, rng), reg), -np.inf
+    for _ in range(max_iter):
+        resp, ll = gmm_e_step(X, gmm)
+        if abs(ll - previous) < tol:
+            break
+        gmm, previous = gmm_m_step(X, resp, reg), ll
+    _, ll = gmm_e_step(X, gmm)  # the log-likelihood of the parameters returned
+    n, D = X.shape
+    n_params = k * D * (D + 1) / 2 + k * D + k - 1
+    return {**gmm, "log_likelihood": ll * n, "aic": -2 * ll * n + 2 * n_params}
+
+
+def fit_best_gmm(X, ks, rng):
+    """A GMM per k in ks (k <= number of points); the one with the lowest AIC."""
+    fits = [fit_gmm(X, k, rng) for k in ks if k <= len(X)]
+    return min(fits, key=lambda g: g["aic"])
+
+
+class Curriculum:
+    """ALP-GMM: a GMM over (task, ALP) of the recent episodes, tasks c = (psi - psi_min) / (psi_max - psi_min) in
+    [0, 1]^d; training tasks come from its components in proportion to their mean ALP (and 20% uniform)."""
+
+    def __init__(self, args):
+        space = envs.param_space(env_name(args))
+        self.names, self.psi_min, self.psi_max = space.names, space.low.copy(), space.high.copy()
+        self.fit_rate, self.random_fraction = args.fit_rate, args.random_fraction
+        self.ks = range(args.min_components, args.max_components + 1)
+        self.rng = np.random.default_rng(args.seed)
+        self.tasks, self.returns, self.alps = np.zeros((0, space.dim)), np.zeros(0), np.zeros(0)  # the history
+        self.n, self.gmm = 0, None  # episodes recorded; the last fit (None while bootstrapping)
+
+    def window(self):
+        """The last fit_rate episodes: the points of the next fit."""
+        return slice(max(0, self.n - self.fit_rate), self.n)
+
+    def sample(self, k):
+        d = len(self.names)
+        c = np.empty((k, d))
+        for i in range(k):
+            if self.gmm is None or self.rng.random() < self.random_fraction:
+                c[i] = self.rng.random(d)  # uniform: the bootstrap, and random_fraction of the tasks afterwards
+                continue
+            alp = np.maximum(self.gmm["means"][:, -1], 0)  # each component's mean ALP, not its weight
+            j = self.rng.choice(len(alp), p=alp / alp.sum() if alp.sum() > 0 else None)
+            x = self.gmm["means"][j] + np.linalg.cholesky(self.gmm["covs"][j]) @ self.rng.standard_normal(d + 1)
+            c[i] = np.clip(x[:d], 0, 1)  # drop the ALP coordinate
+        return np.clip(self.psi_min + c * (self.psi_max - self.psi_min), self.psi_min, self.psi_max)
+
+    def record_episode(self, psi, episodic_return, x0):
+        task = (np.asarray(psi, dtype=np.float64) - self.psi_min) / (self.psi_max - self.psi_min)
+        alp = empirical_alp(self.tasks[: self.n], self.returns[: self.n], task, episodic_return)
+        if self.n == len(self.returns):  # grow the history buffers by doubling (amortised O(1) appends)
+            grow = lambda a: np.concatenate([a, np.zeros((max(len(a), 256),) + a.shape[1:])])  # noqa: E731
+            self.tasks, self.returns, self.alps = grow(self.tasks), grow(self.returns), grow(self.alps)
+        self.tasks[self.n], self.returns[self.n], self.alps[self.n] = task, episodic_return, alp
+        self.n += 1
+        if self.n % self.fit_rate == 0:  # the first fit ends the bootstrap of fit_rate uniform episodes
+            self.fit()
+
+    def fit(self):
+        """GMMs with k = min..max components on the last fit_rate (task, ALP) points; the lowest AIC is kept."""
+        window = slice(self.n - self.fit_rate, self.n)
+        alps = self.alps[window]
+        # EM is affine-equivariant except for its k-means++ start and reg: fit with the ALPs scaled into [0, 1] (like
+        # the tasks), then map the fit back to ALP units
+        s = np.ones(len(self.names) + 1)
+        s[-1] = alps.max() if alps.max() > 0 else 1.0
+        gmm = fit_best_gmm(np.column_stack([self.tasks[window], alps]) / s, self.ks, self.rng)
+        self.gmm = {"weights": gmm["weights"], "means": gmm["means"] * s, "covs": gmm["covs"] * np.outer(s, s)}
+
+    def update(self, agent, b_x, b_psi, iteration, num_iterations):
+        return {}  # ALP-GMM adapts from the episodes' returns only (record_episode)
+
+    def describe(self):
+        """The console progress line's view of the curriculum."""
+        s = self.summary()
+        means = ", ".join(f"{n}={s[f'mean_{n}']:.4g}" for n in self.names)
+        return f"GMM k={s['n_components']:.0f}, mean ALP {s['mean_alp']:.3g}, tasks ({means})"
+
+    def summary(self):
+        """The current fit's size; the mean ALP and the mean/std of the sampled tasks (env units: mean_<name>,
+        std_<name>, as the report plots them) over the last fit_rate episodes."""
+        out = {"n_components": float(0 if self.gmm is None else len(self.gmm["weights"]))}
+        w = self.window()
+        out["mean_alp"] = float(self.alps[w].mean()) if self.n else 0.0
+        width = self.psi_max - self.psi_min
+        # before any episode: the uniform bootstrap's mean and std
+        mean = self.tasks[w].mean(0) if self.n else np.full(len(self.names), 0.5)
+        std = self.tasks[w].std(0) if self.n else np.full(len(self.names), math.sqrt(1 / 12))
+        out.update({f"mean_{n}": float(v) for n, v in zip(self.names, self.psi_min + mean * width)})
+        out.update({f"std_{n}": float(v) for n, v in zip(self.names, std * width)})
+        return out
+
+    def state_dict(self):
+        return {
+            "tasks": self.tasks[: self.n].copy(),
+            "returns": self.returns[: self.n].copy(),
+            "alps": self.alps[: self.n].copy(),
+            "gmm": None if self.gmm is None else {k: v.copy() for k, v in self.gmm.items()},
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state):
+        self.tasks, self.returns, self.alps = (np.array(state[k], dtype=np.float64) for k in ("tasks", "returns", "alps"))
+        self.n = len(self.returns)
+        self.gmm = None if state["gmm"] is None else {k: np.array(v) for k, v in state["gmm"].items()}
+        self.rng.bit_generator.state = state["rng"]
+
+
+# === shared block 2: identical in every training script (tests/test_consistency.py) ===
+def save_atomic(obj, path):
+    """torch.save to a temp file in the same directory, then rename: a crash never leaves a half-written file."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path):
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)  # our own file: it holds RNG states and args
+    except Exception as e:  # a truncated or foreign file: say which and why, not a pickle traceback
+        raise UsageError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from None
+
+
+def policy(agent, device, obs_key):
+    """The deterministic policy obs -> actions (mean action), for evaluation."""
+
+    def act(obs):
+        with torch.no_grad():
+            x, psi = torch.as_tensor(obs[obs_key], device=device), torch.as_tensor(obs["params"], device=device)
+            return agent.act(x, psi).cpu().numpy()
+
+    return act
+
+
+def evaluate_policy(agent, device, pairs, args):
+    name = env_name(args)
+    act = policy(agent, device, envs.OBS_KEYS[name])
+    return envs.evaluate(
+        act, name, pairs, num_envs=args.eval_envs, asynchronous=args.async_envs, max_steps=args.max_episode_steps
+    )
+
+
+def record_video(agent, device, pair, args, path, max_frames=300):
+    """One deterministic episode on (psi, seed), rendered to an animated GIF (every k-th frame, <= max_frames)."""
+    from PIL import Image  # only needed here
+
+    env = gym.make(
+        args.env_id,
+        render_mode="rgb_array",
+        **({} if args.max_episode_steps is None else {"max_episode_steps": args.max_episode_steps}),
+    )
+    act, (psi, seed) = policy(agent, device, envs.OBS_KEYS[env_name(args)]), pair
+    obs, _ = env.reset(seed=int(seed), options={"params": psi})
+    frames, done = [env.render()], False
+    while not done:
+        batch = {k: v[None] for k, v in obs.items()}
+        obs, _, terminated, truncated, _ = env.step(np.clip(act(batch)[0], env.action_space.low, env.action_space.high))
+        frames.append(env.render())
+        done = terminated or truncated
+    env.close()
+    every = math.ceil(len(frames) / max_frames)
+    images = [Image.fromarray(f) for f in frames[::every]]
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    images[0].save(
+        path, save_all=True, append_images=images[1:], duration=int(1000 * every / env.metadata["render_fps"]), loop=0
+    )
+
+
+def main(args):
+    # run setup (a resumed run continues in its own directory with its own arguments)
+    ckpt = None
+    if args.resume is not None:
+        ckpt = load_checkpoint(args.resume)
+        runs_dir, run_name = os.path.split(os.path.dirname(os.path.abspath(args.resume)))  # wherever the run now lies
+        overrides = {
+            "resume": args.resume,
+            "total_timesteps": args.total_timesteps,
+            "runs_dir": runs_dir,
+            "run_name": run_name,
+        }
+        args = Args(**{**ckpt["args"], **overrides})
+    args = fill_defaults(args)
+    check_args(args)
+    name = env_name(args)
+    obs_key = envs.OBS_KEYS[name]  # the observation x ("state" or "image"); psi is obs["params"]
+    args.batch_size = int(args.num_envs * args.num_steps)
+    args.minibatch_size = int(args.batch_size // args.num_minibatches)
+    args.num_iterations = max(1, args.total_timesteps // args.batch_size)
+    if args.run_name is None:
+        args.run_name = f"{name}__{method_name(args)}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.runs_dir, args.run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    writer = SummaryWriter(run_dir)
+    if ckpt is None:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup
+    vec_cls = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
+    env_fns = [make_env(args.env_id, args.max_episode_steps) for _ in range(args.num_envs)]
+    vec = vec_cls(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    assert isinstance(vec.single_action_space, gym.spaces.Box), "only continuous action space is supported"
+    x_space, psi_space = vec.single_observation_space[obs_key], vec.single_observation_space["params"]
+
+    agent = make_agent(args, vec.single_observation_space, vec.single_action_space).to(device)
+    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: ~20% faster steps
+    curriculum = Curriculum(args)
+    eval_pairs = envs.eval_set(name)[: args.eval_episodes]
+    act_low, act_high = vec.single_action_space.low, vec.single_action_space.high
+
+    # ALGO Logic: Storage setup
+    x_dtype = torch.uint8 if x_space.dtype == np.uint8 else torch.float32  # images stay uint8 in the buffer
+    obs_x = torch.zeros((args.num_steps, args.num_envs) + x_space.shape, dtype=x_dtype).to(device)
+    obs_psi = torch.zeros((args.num_steps, args.num_envs) + psi_space.shape).to(device)
+    actions = torch.zeros((args.num_steps, args.num_envs) + vec.single_action_space.shape).to(device)
+    logprobs = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    values = torch.zeros((args.num_steps, args.num_envs)).to(device)
+
+    # TRY NOT TO MODIFY: start the game (or rebuild it exactly from the checkpoint)
+    global_step, start_iteration, progress = 0, 1, {"eval_curve": [], "curriculum_curve": [], "best": None, "train_time": 0.0}
+    queued = curriculum.sample(args.num_envs)  # psi of each env's next episode (taken at its autoreset)
+    vec.set_attr("next_params", list(queued))
+    next_obs, _ = vec.reset(seed=args.seed)
+    if ckpt is not None:
+        agent.load_state_dict(ckpt["agent"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        curriculum.load_state_dict(ckpt["curriculum"])
+        global_step, start_iteration, progress = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["progress"]
+        random.setstate(ckpt["rng"]["python"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        if device.type == "cuda" and ckpt["rng"]["cuda"]:
+            torch.cuda.set_rng_state_all(ckpt["rng"]["cuda"])
+        for i, record in enumerate(ckpt["env_records"]):
+            next_obs, _ = vec.reset(options={"reset_mask": np.arange(args.num_envs) == i, "replay": record})
+        queued = np.array(ckpt["queued"])
+        vec.set_attr("next_params", list(queued))
+        print(f"resumed {args.resume} at step {global_step}", flush=True)
+    episode_x0 = [next_obs[obs_key][i].copy() for i in range(args.num_envs)] if ckpt is None else ckpt["episode_x0"]
+    next_done = torch.zeros(args.num_envs).to(device)
+    timers = dict.fromkeys(["env", "inference", "update", "curriculum", "eval"], 0.0)
+    start_time, start_step, last_print, train_time_before = time.time(), global_step, 0.0, progress["train_time"]
+
+    def checkpoint(name, iteration):
+        state = {
+            "agent": agent.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "curriculum": curriculum.state_dict(),
+            "global_step": global_step,
+            "iteration": iteration,
+            "rng": {"python": random.getstate(), "torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state_all()},
+            "args": asdict(args),
+            "progress": progress,
+            "env_records": vec.get_attr("record"),
+            "queued": queued.tolist(),
+            "episode_x0": episode_x0,
+        }
+        save_atomic(state, os.path.join(run_dir, name))
+
+    def run_eval():
+        t0 = time.time()
+        records = evaluate_policy(agent, device, eval_pairs, args)
+        if args.capture_video:
+            record_video(agent, device, eval_pairs[0], args, os.path.join(run_dir, "videos", f"eval_{global_step}.gif"))
+        returns = np.array([r["return"] for r in records])
+        progress["eval_curve"].append((global_step, float(returns.mean()), float(returns.std())))
+        writer.add_scalar("eval/mean_return", returns.mean(), global_step)
+        writer.add_scalar("eval/std_return", returns.std(), global_step)
+        writer.add_scalar("eval/iqm_return", envs.iqm(returns), global_step)
+        if progress["best"] is None or returns.mean() > progress["best"][1]:
+            progress["best"] = (global_step, float(returns.mean()))
+            save_atomic(
+                {"agent": agent.state_dict(), "global_step": global_step, "args": asdict(args)},
+                os.path.join(run_dir, "best.pt"),
+            )
+        timers["eval"] += time.time() - t0
+
+    for iteration in range(start_iteration, args.num_iterations + 1):
+        # Annealing the rate if instructed to do so.
+        if args.anneal_lr:
+            frac = 1.0 - (iteration - 1.0) / args.num_iterations
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+
+        for step in range(0, args.num_steps):
+            global_step += args.num_envs
+            obs_x[step] = torch.as_tensor(next_obs[obs_key], device=device)
+            obs_psi[step] = torch.as_tensor(next_obs["params"], device=device)
+            dones[step] = next_done
+
+            # ALGO LOGIC: action logic
+            t0 = time.time()
+            with torch.no_grad():
+                action, logprob, _, value = agent.get_action_and_value(obs_x[step], obs_psi[step])
+                values[step] = value.flatten()
+            actions[step] = action
+            logprobs[step] = logprob
+            t1 = time.time()
+
+            # TRY NOT TO MODIFY: execute the game and log data.
+            next_obs, reward, terminations, truncations, infos = vec.step(np.clip(action.cpu().numpy(), act_low, act_high))
+            timers["env"] += time.time() - t1
+            timers["inference"] += t1 - t0
+            next_done_np = np.logical_or(terminations, truncations)
+            truncated_only = truncations & ~terminations
+            if truncated_only.any():  # a time limit is not a terminal state: bootstrap with V(final observation)
+                final = infos["final_obs"][truncated_only]
+                with torch.no_grad():
+                    fx = torch.as_tensor(np.stack([o[obs_key] for o in final]), device=device)
+                    fpsi = torch.as_tensor(np.stack([o["params"] for o in final]), device=device)
+                    reward = reward.astype(np.float64)
+                    reward[truncated_only] += args.gamma * agent.get_value(fx, fpsi).flatten().cpu().numpy()
+            rewards[step] = torch.as_tensor(reward, device=device).view(-1)
+            next_done = torch.as_tensor(next_done_np, dtype=torch.float32, device=device)
+            if next_done_np.any():
+                final_info = infos["final_info"]
+                for i in np.flatnonzero(next_done_np):
+                    ep_return, ep_length = float(final_info["episode"]["r"][i]), int(final_info["episode"]["l"][i])
+                    writer.add_scalar("charts/episodic_return", ep_return, global_step)
+                    writer.add_scalar("charts/episodic_length", ep_length, global_step)
+                    curriculum.record_episode(final_info["params"][i], ep_return, episode_x0[i])
+                    episode_x0[i] = next_obs[obs_key][i].copy()
+                    progress["last_return"] = ep_return
+                queued[next_done_np] = curriculum.sample(int(next_done_np.sum()))
+                vec.set_attr("next_params", list(queued))
+
+        # bootstrap value if not done
+        t0 = time.time()
+        with torch.no_grad():
+            next_value = agent.get_value(
+                torch.as_tensor(next_obs[obs_key], device=device), torch.as_tensor(next_obs["params"], device=device)
+            ).reshape(1, -1)
+            advantages = torch.zeros_like(rewards).to(device)
+            lastgaelam = 0
+            for t in reversed(range(args.num_steps)):
+                if t == args.num_steps - 1:
+                    nextnonterminal = 1.0 - next_done
+                    nextvalues = next_value
+                else:
+                    nextnonterminal = 1.0 - dones[t + 1]
+                    nextvalues = values[t + 1]
+                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
+            returns = advantages + values
+
+        # flatten the batch
+        b_x = obs_x.reshape((-1,) + x_space.shape)
+        b_psi = obs_psi.reshape((-1,) + psi_space.shape)
+        b_logprobs = logprobs.reshape(-1)
+        b_actions = actions.reshape((-1,) + vec.single_action_space.shape)
+        b_advantages = advantages.reshape(-1)
+        b_returns = returns.reshape(-1)
+        b_values = values.reshape(-1)
+
+        # Optimizing the policy and value network
+        clipfracs = []
+        for epoch in range(args.update_epochs):
+            b_inds = torch.randperm(args.batch_size, device=device)
+            for mb_inds in torch.tensor_split(b_inds, args.num_minibatches):  # 1000 / 16: minibatches of 63 and 62
+                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_x[mb_inds], b_psi[mb_inds], b_actions[mb_inds])
+                logratio = newlogprob - b_logprobs[mb_inds]
+                ratio = logratio.exp()
+
+                with torch.no_grad():
+                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
+                    old_approx_kl = (-logratio).mean()
+                    approx_kl = ((ratio - 1) - logratio).mean()
+                    clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
+
+                mb_advantages = b_advantages[mb_inds]
+                if args.norm_adv:
+                    mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+                # Policy loss
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+
+                # Value loss
+                newvalue = newvalue.view(-1)
+                if args.clip_vloss:
+                    v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
+                    v_clipped = b_values[mb_inds] + torch.clamp(newvalue - b_values[mb_inds], -args.clip_coef, args.clip_coef)
+                    v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
+                    v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
+                else:
+                    v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean()
+
+                entropy_loss = entropy.mean()
+                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                optimizer.step()
+
+            if args.target_kl is not None and approx_kl > args.target_kl:
+                break
+
+        if not all(torch.isfinite(v).all() for v in (loss, b_values, *agent.parameters())):
+            raise FloatingPointError(f"non-finite loss, values or weights after the update at step {global_step}")
+        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+        timers["update"] += time.time() - t0
+
+        # CURRICULUM: move psi_t with the value's gradient, then give the envs' next episodes the new bounds
+        t0 = time.time()
+        cur_log = curriculum.update(agent, b_x, b_psi, iteration, args.num_iterations)
+        queued = curriculum.sample(args.num_envs)
+        vec.set_attr("next_params", list(queued))
+        summary = curriculum.summary()
+        progress["curriculum_curve"].append((global_step, summary))
+        for k, v in {**summary, **cur_log}.items():
+            writer.add_scalar(f"curriculum/{k}", v, global_step)
+        timers["curriculum"] += time.time() - t0
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
+        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+        writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+        writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
+        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+        writer.add_scalar("losses/explained_variance", explained_var, global_step)
+        elapsed = time.time() - start_time
+        sps = int((global_step - start_step) / max(elapsed - timers["eval"], 1e-9))
+        writer.add_scalar("charts/SPS", sps, global_step)
+        for k, v in timers.items():
+            writer.add_scalar(f"time/{k}_s", v, global_step)
+
+        # evaluation on E_eval, best.pt, last.pt
+        is_last = iteration == args.num_iterations
+        if global_step // args.eval_freq > (global_step - args.batch_size) // args.eval_freq or is_last:
+            run_eval()
+        progress["train_time"] = train_time_before + time.time() - start_time
+        if iteration % args.checkpoint_freq == 0 or is_last:
+            checkpoint("last.pt", iteration)
+        if time.time() - last_print > 10 or is_last:
+            last_print = time.time()
+            eta = (args.num_iterations - iteration) * elapsed / max(iteration - start_iteration + 1, 1)
+            best, last = progress["best"][1] if progress["best"] else float("nan"), progress.get("last_return", float("nan"))
+            print(
+                f"step {global_step}/{args.total_timesteps} | SPS {sps} | return {last:.1f} | best eval {best:.1f}"
+                f" | {curriculum.describe()} | ETA {eta / 60:.1f} min",
+                flush=True,
+            )
+    vec.close()
+
+    # final test of best.pt on E_test, results.json
+    best = torch.load(os.path.join(run_dir, "best.pt"), map_location=device, weights_only=False)
+    agent.load_state_dict(best["agent"])
+    t0 = time.time()
+    records = evaluate_policy(agent, device, envs.test_set(name)[: args.test_episodes], args)
+    test = envs.aggregate(records, name)
+    for k, v in test.items():
+        writer.add_scalar(f"test/{k}", v, global_step)
+    path = envs.write_results(
+        os.path.join(run_dir, "results.json"),
+        args=asdict(args),
+        env=name,
+        method=method_name(args),
+        seed=args.seed,
+        train_time_s=progress["train_time"],
+        eval_curve=progress["eval_curve"],
+        curriculum_curve=progress["curriculum_curve"],
+        best_step=best["global_step"],
+        test=test,
+        test_episodes=records,
+        extra={"timers_s": timers, "test_time_s": time.time() - t0},
+    )
+    writer.close()
+    print(f"test on {len(records)} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")
+    print(f"results: {path}")
+    return path
+
+
+if __name__ == "__main__":
+    cli_args = tyro.cli(Args)
+    script = os.path.basename(__file__)
+    try:
+        main(cli_args)
+    except UsageError as e:
+        print(f"{script}: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except FloatingPointError as e:  # the NaN guard: last.pt still holds the last good state
+        sys.exit(f"{script}: error: {e}; the last good checkpoint is the run's last.pt")
+    except KeyboardInterrupt:
+        sys.exit(f"{script}: interrupted; continue with --resume <run dir>/last.pt")
+# === end of shared block 2 ===
