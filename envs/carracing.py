@@ -64,7 +64,7 @@ from gymnasium.envs.box2d.car_racing import (
 )
 from gymnasium.utils import EzPickle
 
-from envs.params import param_space
+from envs.params import EpisodeParams, param_space
 
 SPACE = param_space("carracing")
 
@@ -239,8 +239,10 @@ class _ContactListener(contactListener):
         self.env._contact(contact, False)
 
 
-class CarRacingObstacles(CarRacing):
+class CarRacingObstacles(EpisodeParams, CarRacing):
     """gymnasium's CarRacing with turn rate kappa and obstacle probability p set per episode."""
+
+    space = SPACE
 
     def __init__(
         self,
@@ -254,15 +256,8 @@ class CarRacingObstacles(CarRacing):
         """``params``: the parameters of episodes that are given none (default: gymnasium's (0.31, 0.05))."""
         super().__init__(render_mode, verbose, lap_complete_percent, domain_randomize, continuous)
         EzPickle.__init__(self, render_mode, params, lap_complete_percent, domain_randomize, continuous, verbose)
-        self.default_params = SPACE.default.copy() if params is None else SPACE.validate(params)
-        self._next_params: np.ndarray | None = None
-        self.observation_space = spaces.Dict(
-            {
-                "image": self.observation_space,
-                "params": spaces.Box(SPACE.valid_low.astype(np.float32), SPACE.valid_high.astype(np.float32)),
-            }
-        )
-        self.psi = self.default_params.copy()
+        self._init_params(params)
+        self.observation_space = spaces.Dict({"image": self.observation_space, "params": self._params_box()})
         self._psi_obs = self.psi.astype(np.float32)
         self._listener = _ContactListener(self)
         self.world = Box2D.b2World((0, 0), contactListener=self._listener)
@@ -276,25 +271,6 @@ class CarRacingObstacles(CarRacing):
         self.track_attempts = 0
         self._surfaces: tuple | None = None  # the fast renderer's surfaces, created on first use
         self._font: pygame.font.Font | None = None
-
-    # -- parameters -------------------------------------------------------------------------------------------
-    @property
-    def next_params(self) -> np.ndarray | None:
-        """Parameters queued for the next reset that is given none (vector-env autoreset); used once."""
-        return self._next_params
-
-    @next_params.setter
-    def next_params(self, psi) -> None:
-        self._next_params = None if psi is None else SPACE.validate(psi, what="next_params")
-
-    def _episode_params(self, options: dict | None) -> np.ndarray:
-        if options is not None and options.get("params") is not None:
-            self._next_params = None  # an explicit choice supersedes the queue
-            return SPACE.validate(options["params"])
-        if self._next_params is not None:
-            psi, self._next_params = self._next_params, None
-            return psi
-        return self.default_params.copy()
 
     @property
     def kappa(self) -> float:

@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from gymnasium import spaces
 
 
 @dataclass(frozen=True)
@@ -102,3 +103,40 @@ def param_space(name: str) -> ParamSpace:
         return _SPACES[name]
     except KeyError:
         raise ValueError(f"unknown environment {name!r}; expected one of {sorted(_SPACES)}") from None
+
+
+class EpisodeParams:
+    """Per-episode parameters psi for a gymnasium env (mixin; the class sets ``space``).
+
+    psi comes from ``reset(options={"params": psi})``, else from ``next_params`` (queued beforehand, e.g. by
+    ``envs.set_attr`` for vector-env autoreset, which passes no options; used once), else the defaults.
+    """
+
+    space: ParamSpace
+
+    def _init_params(self, params) -> None:
+        self.default_params = self.space.default.copy() if params is None else self.space.validate(params)
+        self._next_params: np.ndarray | None = None
+        self.psi = self.default_params.copy()
+
+    def _params_box(self) -> spaces.Box:
+        """The observation's ``params`` entry: the valid range, float32."""
+        return spaces.Box(self.space.valid_low.astype(np.float32), self.space.valid_high.astype(np.float32))
+
+    @property
+    def next_params(self) -> np.ndarray | None:
+        """Parameters queued for the next reset that is given none (vector-env autoreset); used once."""
+        return self._next_params
+
+    @next_params.setter
+    def next_params(self, psi) -> None:
+        self._next_params = None if psi is None else self.space.validate(psi, what="next_params")
+
+    def _episode_params(self, options: dict | None) -> np.ndarray:
+        if options is not None and options.get("params") is not None:
+            self._next_params = None  # an explicit choice supersedes the queue
+            return self.space.validate(options["params"])
+        if self._next_params is not None:
+            psi, self._next_params = self._next_params, None
+            return psi
+        return self.default_params.copy()

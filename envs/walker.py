@@ -46,7 +46,7 @@ from gymnasium.envs.box2d.bipedal_walker import (
 )
 from gymnasium.utils import EzPickle
 
-from envs.params import param_space
+from envs.params import EpisodeParams, param_space
 
 SPACE = param_space("walker")
 
@@ -150,44 +150,19 @@ def calibrate_slope_threshold(n_terrains: int = 200, seed: int = 0, quantile: fl
     return float(np.quantile(np.concatenate(stats), quantile))
 
 
-class BipedalWalkerTerrain(BipedalWalker):
+class BipedalWalkerTerrain(EpisodeParams, BipedalWalker):
     """gymnasium's BipedalWalker (normal mode) with friction, pits and slope set per episode."""
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": FPS}
+    space = SPACE
 
     def __init__(self, render_mode: str | None = None, params=None):
         """``params``: the parameters of episodes that are given none (default: gymnasium's (2.5, 0, 0))."""
         super().__init__(render_mode=render_mode, hardcore=False)
         EzPickle.__init__(self, render_mode, params)
-        self.default_params = SPACE.default.copy() if params is None else SPACE.validate(params)
-        self._next_params: np.ndarray | None = None
-        self.observation_space = spaces.Dict(
-            {
-                "state": self.observation_space,
-                "params": spaces.Box(SPACE.valid_low.astype(np.float32), SPACE.valid_high.astype(np.float32)),
-            }
-        )
-        self.psi = self.default_params.copy()
+        self._init_params(params)
+        self.observation_space = spaces.Dict({"state": self.observation_space, "params": self._params_box()})
         self.pits: list[tuple[float, float, float]] = []
-
-    # -- parameters -------------------------------------------------------------------------------------------
-    @property
-    def next_params(self) -> np.ndarray | None:
-        """Parameters queued for the next reset that is given none (vector-env autoreset); used once."""
-        return self._next_params
-
-    @next_params.setter
-    def next_params(self, psi) -> None:
-        self._next_params = None if psi is None else SPACE.validate(psi, what="next_params")
-
-    def _episode_params(self, options: dict | None) -> np.ndarray:
-        if options is not None and options.get("params") is not None:
-            self._next_params = None  # an explicit choice supersedes the queue
-            return SPACE.validate(options["params"])
-        if self._next_params is not None:
-            psi, self._next_params = self._next_params, None
-            return psi
-        return self.default_params.copy()
 
     # -- episode ----------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):

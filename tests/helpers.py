@@ -2,8 +2,10 @@
 
 import importlib.util
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +29,20 @@ def run_script(script: Path, args, runs_dir, name, check=True, timeout=300):
     if check:
         assert out.returncode == 0, out.stderr[-3000:]
     return out
+
+
+def kill_after_first_checkpoint(script: Path, args, runs_dir, name) -> Path:
+    """Start a run, SIGKILL it as soon as its first last.pt exists (before its end), return that last.pt."""
+    cmd = [sys.executable, str(script), *args, "--runs-dir", str(runs_dir), "--run-name", name]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = Path(runs_dir) / name / "last.pt"
+    deadline = time.time() + 120
+    while not last.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert last.exists() and not (last.parent / "results.json").exists(), "the run was not stopped mid-way"
+    return last
 
 
 def check_run(run_dir: Path, env_name: str, method: str, eval_steps: list[int], n_test: int) -> dict:

@@ -1,16 +1,13 @@
 """baselines/{vanilla,random_sampling,manual,frontier,reverse}.py: the curriculum rules, state round trips, env defaults,
 bad input, and a smoke run of every script on both envs."""
 
-import signal
-import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import torch
 import tyro
-from helpers import ENV, ROOT, check_run, load_script, run_script
+from helpers import ROOT, check_run, kill_after_first_checkpoint, load_script, run_script
 
 import envs
 
@@ -362,15 +359,7 @@ def test_killed_frontier_run_resumes_to_the_same_result(tmp_path):
     script = ROOT / "baselines" / "frontier.py"
     args = ["--env", "walker", *SMOKE, "--total-timesteps", "3000", "--checkpoint-freq", "1"]
     run_script(script, args, tmp_path, "whole")
-    cmd = [sys.executable, str(script), *args, "--runs-dir", str(tmp_path), "--run-name", "killed"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    last = tmp_path / "killed" / "last.pt"
-    deadline = time.time() + 120
-    while not last.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert last.exists() and not (tmp_path / "killed" / "results.json").exists()
+    last = kill_after_first_checkpoint(script, args, tmp_path, "killed")
     resume = ["--env", "walker", "--resume", str(last), "--total-timesteps", "3000"]  # tyro requires --env here too
     out = run_script(script, resume, tmp_path, "ignored-on-resume")
     assert "resumed" in out.stdout

@@ -1,15 +1,11 @@
 """reparam_ppo_walker.py: the curriculum math, end-to-end smoke runs, determinism, resume and bad input."""
 
 import json
-import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
 import torch
-from helpers import ENV, ROOT, check_run, load_script, run_script
+from helpers import ROOT, check_run, kill_after_first_checkpoint, load_script, run_script
 
 import envs
 
@@ -168,15 +164,7 @@ def test_same_seed_same_result(tmp_path):
 def test_killed_run_resumes_to_the_same_result(tmp_path):
     args = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1"]
     run(args, tmp_path, "whole")
-    cmd = [sys.executable, str(SCRIPT), *args, "--runs-dir", str(tmp_path), "--run-name", "killed"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    last = tmp_path / "killed" / "last.pt"
-    deadline = time.time() + 120
-    while not last.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert last.exists() and not (tmp_path / "killed" / "results.json").exists()
+    last = kill_after_first_checkpoint(SCRIPT, args, tmp_path, "killed")
     out = run(["--resume", str(last), "--total-timesteps", "4000"], tmp_path, "ignored-on-resume")
     assert "resumed" in out.stdout
     whole = envs.read_results(tmp_path / "whole" / "results.json")
