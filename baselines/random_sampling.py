@@ -1,7 +1,9 @@
 # Random sampling (domain randomisation, psi ~ U[psi_min, psi_max]) + PPO on --env carracing|walker. See README "Baselines".
 import math
+import multiprocessing
 import os
 import random
+import signal
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -164,6 +166,8 @@ def check_args(args):
 
 def make_env(env_id, max_episode_steps):
     def thunk():
+        if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is the trainer's to handle
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         env = gym.make(env_id, **({} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}))
         env = gym.wrappers.RecordEpisodeStatistics(env)
         return envs.EpisodeReplay(env)  # records (seed, psi, actions): a resumed run continues exactly
@@ -315,6 +319,20 @@ class Curriculum:
 
 
 # === shared block 2: identical in every training script (tests/test_consistency.py) ===
+def stop_on_ctrl_c():
+    """First Ctrl-C: finish the current update, write last.pt, stop. A second one stops at once."""
+    requested = []
+
+    def handler(signum, frame):
+        if requested:
+            raise KeyboardInterrupt
+        requested.append(signum)
+        print("\nCtrl-C: finishing this update to write last.pt (press again to stop at once)", file=sys.stderr, flush=True)
+
+    signal.signal(signal.SIGINT, handler)
+    return requested
+
+
 def save_atomic(obj, path):
     """torch.save to a temp file in the same directory, then rename: a crash never leaves a half-written file."""
     tmp = f"{path}.tmp{os.getpid()}"
@@ -456,6 +474,7 @@ def main(args):
     next_done = torch.zeros(args.num_envs).to(device)
     timers = dict.fromkeys(["env", "inference", "update", "curriculum", "eval"], 0.0)
     start_time, start_step, last_print, train_time_before = time.time(), global_step, 0.0, progress["train_time"]
+    stop_requested = stop_on_ctrl_c()
 
     def checkpoint(name, iteration):
         state = {
@@ -650,8 +669,11 @@ def main(args):
         if global_step // args.eval_freq > (global_step - args.batch_size) // args.eval_freq or is_last:
             run_eval()
         progress["train_time"] = train_time_before + time.time() - start_time
-        if iteration % args.checkpoint_freq == 0 or is_last:
+        if iteration % args.checkpoint_freq == 0 or is_last or stop_requested:
             checkpoint("last.pt", iteration)
+        if stop_requested and not is_last:
+            print(f"stopped at step {global_step}; continue with --resume {os.path.join(run_dir, 'last.pt')}", file=sys.stderr)
+            raise SystemExit(130)
         if time.time() - last_print > 10 or is_last:
             last_print = time.time()
             eta = (args.num_iterations - iteration) * elapsed / max(iteration - start_iteration + 1, 1)
@@ -662,6 +684,7 @@ def main(args):
                 flush=True,
             )
     vec.close()
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on, Ctrl-C stops at once
 
     # final test of best.pt on E_test, results.json
     best = torch.load(os.path.join(run_dir, "best.pt"), map_location=device, weights_only=False)
@@ -701,6 +724,6 @@ if __name__ == "__main__":
         sys.exit(2)
     except FloatingPointError as e:  # the NaN guard: last.pt still holds the last good state
         sys.exit(f"{script}: error: {e}; the last good checkpoint is the run's last.pt")
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # a second Ctrl-C: last.pt is the last one written (every --checkpoint-freq updates)
         sys.exit(f"{script}: interrupted; continue with --resume <run dir>/last.pt")
 # === end of shared block 2 ===

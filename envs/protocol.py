@@ -22,8 +22,11 @@ Every method is evaluated by this code on the same environments, which is what m
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import multiprocessing
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -144,6 +147,12 @@ def _env_info(infos: dict, i: int) -> dict:
     return out
 
 
+def _make_env(env_id: str, kwargs: dict) -> gym.Env:
+    if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is the caller's to handle
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return gym.make(env_id, **kwargs)
+
+
 def evaluate(
     act: Callable[[Any], Any],
     name: str,
@@ -185,7 +194,7 @@ def evaluate(
         return []
     n = min(num_envs, len(todo))
     make_kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
-    fns = [lambda: gym.make(env_id, **make_kwargs) for _ in range(n)]
+    fns = [functools.partial(_make_env, env_id, make_kwargs) for _ in range(n)]
     # DISABLED autoreset: every episode starts from our own reset with its own seed and psi, never an autoreset.
     if asynchronous and n > 1:
         vec = gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.DISABLED, context=context)

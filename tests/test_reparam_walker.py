@@ -1,11 +1,15 @@
 """reparam_ppo_walker.py: the curriculum math, end-to-end smoke runs, determinism, resume and bad input."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
-from helpers import ROOT, check_run, kill_after_first_checkpoint, load_script, run_script
+from helpers import ENV, ROOT, check_run, kill_after_first_checkpoint, load_script, run_script
 
 import envs
 
@@ -203,3 +207,24 @@ def test_results_json_is_plain_json(tmp_path):
     run(SMOKE, tmp_path, "run")
     data = json.loads((tmp_path / "run" / "results.json").read_text())
     assert data["best_step"] in (1000, 2000) and data["train_time_s"] > 0
+
+
+def test_ctrl_c_finishes_the_update_writes_last_pt_and_resumes(tmp_path):
+    """SIGINT to the whole process group (as a terminal sends it), async env workers included."""
+    args = [*SMOKE, "--total-timesteps", "6000", "--checkpoint-freq", "100", "--async-envs"]
+    cmd = [sys.executable, str(SCRIPT), *args, "--runs-dir", str(tmp_path), "--run-name", "run"]
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    first_line = proc.stdout.readline()  # the progress line after the first update
+    assert first_line.startswith("step 1000/6000"), first_line
+    os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "continue with --resume" in stderr and "Traceback" not in stderr
+    last = tmp_path / "run" / "last.pt"
+    assert last.exists() and not (tmp_path / "run" / "results.json").exists()
+    step = torch.load(last, weights_only=False)["global_step"]
+    assert 1000 <= step < 6000
+    run(["--resume", str(last), "--total-timesteps", "6000"], tmp_path, "ignored")
+    assert envs.read_results(tmp_path / "run" / "results.json")["curriculum_curve"][-1][0] == 6000
