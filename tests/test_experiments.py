@@ -2,13 +2,14 @@
 
 import json
 import shutil
+import subprocess
 import sys
 
 import numpy as np
 import pytest
+from helpers import ENV, ROOT, load_script
 
 import envs
-from tests.helpers import ENV, ROOT, load_script
 
 report = load_script(ROOT / "experiments" / "report.py")
 sweep = load_script(ROOT / "experiments" / "sweep.py")
@@ -246,3 +247,11 @@ def test_sweep_dry_run_and_bad_input(tmp_path, capsys):
         with pytest.raises(SystemExit) as e:
             sweep.main(["--dry-run", *bad])
         assert e.value.code == 2 and message in capsys.readouterr().err, bad
+
+
+def test_figures_writes_the_benchmark_grid(tmp_path):
+    out = tmp_path / "envs.png"
+    cmd = [sys.executable, str(ROOT / "experiments" / "figures.py"), "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=ENV)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
