@@ -42,3 +42,17 @@ def test_scripts_import_only_envs_from_the_project(script):
         elif isinstance(node, ast.ImportFrom) and node.module:
             imported.add(node.module.split(".")[0])
     assert imported & PROJECT_PACKAGES <= {"envs"}, f"{script.name} imports {imported & PROJECT_PACKAGES}"
+
+
+if __name__ == "__main__":  # `python tests/test_consistency.py --sync`: copy the reference's blocks into every script
+    import sys
+
+    if sys.argv[1:] != ["--sync"]:
+        sys.exit(f"usage: python {sys.argv[0]} --sync   (after editing the shared blocks of {REFERENCE.name})")
+    reference = {m.group(1): m.group(0) for m in BLOCK.finditer(REFERENCE.read_text())}
+    for script in SCRIPTS:
+        text = script.read_text()
+        synced = BLOCK.sub(lambda m: reference[m.group(1)], text)
+        if synced != text:
+            script.write_text(synced)
+            print(f"synced {script.relative_to(ROOT)}")
