@@ -94,7 +94,7 @@ class Args:
     target_kl: Optional[float] = None
     """the target KL divergence threshold"""
 
-    # Curriculum arguments (paper §3.2, table 4)
+    # Curriculum arguments (paper §4.2 "Curriculum Critic", table 3)
     curriculum_lr: float = 2e-4
     """the curriculum ("critic") learning rate lr"""
     curriculum_lr_ratio: tuple[float, ...] = (1.0, 8.0)
@@ -186,8 +186,8 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
 
 
 class Agent(nn.Module):
-    """Multi-input actor-critic (paper §3.1): a Nature CNN on the image and a small MLP on psi, concatenated, then
-    actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi."""
+    """Multi-input actor-critic (paper §4.1 and Appendix A): a Nature CNN on the image and a small MLP on psi,
+    concatenated, then actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi."""
 
     def __init__(self, obs_space, action_space):
         super().__init__()
@@ -236,7 +236,7 @@ def make_agent(args, obs_space, action_space):
     return Agent(obs_space, action_space)
 
 
-# === the curriculum: Reparam (paper §3.2, Algorithm 1 lines 5-8) ===
+# === the curriculum: Reparam (paper §4.2 "Curriculum Critic", Algorithm 1 lines 5-8) ===
 def method_name(args):
     return "reparam-a" if args.bidirectional else "reparam-m" if args.beta > 0 else "reparam"
 

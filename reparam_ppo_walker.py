@@ -94,7 +94,7 @@ class Args:
     target_kl: Optional[float] = None
     """the target KL divergence threshold"""
 
-    # Curriculum arguments (paper §3.2, table 4)
+    # Curriculum arguments (paper §4.2 "Curriculum Critic", table 4)
     curriculum_lr: float = 2e-4
     """the curriculum ("critic") learning rate lr"""
     curriculum_lr_ratio: tuple[float, ...] = (2.0, 4.0, 1.0)
@@ -228,7 +228,7 @@ def make_agent(args, obs_space, action_space):
     return Agent(obs_space, action_space)
 
 
-# === the curriculum: Reparam (paper §3.2, Algorithm 1 lines 5-8) ===
+# === the curriculum: Reparam (paper §4.2 "Curriculum Critic", Algorithm 1 lines 5-8) ===
 def method_name(args):
     return "reparam-a" if args.bidirectional else "reparam-m" if args.beta > 0 else "reparam"
 
