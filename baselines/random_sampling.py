@@ -124,8 +124,6 @@ class Args:
     # to be filled in runtime
     batch_size: int = 0
     """the batch size (computed in runtime)"""
-    minibatch_size: int = 0
-    """the mini-batch size (computed in runtime)"""
     num_iterations: int = 0
     """the number of iterations (computed in runtime)"""
 
@@ -410,7 +408,6 @@ def main(args):
     name = env_name(args)
     obs_key = envs.OBS_KEYS[name]  # the observation x ("state" or "image"); psi is obs["params"]
     args.batch_size = int(args.num_envs * args.num_steps)
-    args.minibatch_size = int(args.batch_size // args.num_minibatches)
     args.num_iterations = max(1, args.total_timesteps // args.batch_size)
     if args.run_name is None:
         args.run_name = f"{name}__{method_name(args)}__{args.seed}__{int(time.time())}"

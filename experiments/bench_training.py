@@ -84,7 +84,9 @@ def main() -> None:
     steps = results["curriculum_curve"][-1][0]
     train = results["train_time_s"] - timers["eval"]
     sps = steps / train
-    print(f"script: {cli.script}  ({args.num_envs} envs x {args.num_steps} steps, {'async' if args.async_envs else 'sync'})")
+    mode = "async" if args.async_envs else "sync"
+    print(f"script: {cli.script} {' '.join(script_args)}  ({args.num_envs} envs x {args.num_steps} steps)")
+    print(f"raw uses the script's default ({mode}) vector env; training uses the flags above")
     print(f"raw vector env, random actions: {raw:8.0f} steps/s")
     print(f"training loop (no evaluation):  {sps:8.0f} steps/s  = {sps / raw:.0%} of raw")
     print(f"process wall time for {steps} steps: {wall:.1f} s (imports, env start-up, one eval and one test episode included)")
