@@ -12,6 +12,7 @@ The protocol (``envs.protocol``): ``eval_set``/``test_set`` (fixed E_eval/E_test
 import gymnasium as gym
 
 from envs.carracing import CarRacingObstacles
+from envs.discounted import DiscountedReturn
 from envs.params import ParamSpace, param_space
 from envs.protocol import ResultsError, aggregate, eval_set, evaluate, git_commit, iqm, read_results, test_set, write_results
 from envs.replay import EpisodeReplay
@@ -27,4 +28,4 @@ if "BipedalWalkerTerrain-v0" not in gym.registry:
 
 __all__ = ["ENV_IDS", "OBS_KEYS", "BipedalWalkerTerrain", "CarRacingObstacles", "ParamSpace", "param_space"]
 __all__ += ["ResultsError", "aggregate", "eval_set", "evaluate", "git_commit", "iqm", "read_results", "test_set"]
-__all__ += ["write_results", "EpisodeReplay"]
+__all__ += ["write_results", "DiscountedReturn", "EpisodeReplay"]

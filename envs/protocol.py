@@ -29,7 +29,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
@@ -440,9 +439,9 @@ def write_results(
     }
     text = json.dumps(data, indent=1)  # serialise before touching the file: a failure leaves the old one intact
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"  # open(), not mkstemp: the umask's mode (0644), not 0600
     try:
-        with os.fdopen(fd, "w") as f:
+        with open(tmp, "w") as f:
             f.write(text + "\n")
             f.flush()
             os.fsync(f.fileno())

@@ -269,8 +269,11 @@ class BipedalWalkerTerrain(EpisodeParams, BipedalWalker):
                 if edge.contact.touching and edge.contact.manifold.pointCount > 0:
                     x_contact = float(edge.contact.worldManifold.points[0][0])
                     break
-            if any(x0 - HULL_HALF_LENGTH <= x_contact <= x1 + HULL_HALF_LENGTH for x0, x1, _ in self.pits):
-                return "pit"
+            for k, (x0, x1, _) in enumerate(self.pits):
+                if x0 - HULL_HALF_LENGTH <= x_contact <= x1 + HULL_HALF_LENGTH:
+                    # a fall counts its pit as encountered (its margin reaches before the encounter rule's)
+                    self._next_pit = max(self._next_pit, k + 1)
+                    return "pit"
         if self._last_slip_t is not None and self._t - self._last_slip_t < SLIP_WINDOW:
             return "slip"
         if slope_statistic(self._xs, self._surface, hull_x) > SLOPE_THRESHOLD:

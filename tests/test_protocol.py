@@ -4,6 +4,7 @@ import dataclasses
 import json
 import math
 import os
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -311,6 +312,18 @@ def test_results_round_trip(tmp_path):
     assert data["test_episodes"][0]["length"] == 120
     assert os.listdir(path.parent) == ["results.json"]  # no temp file left behind
     assert envs.read_results(_write(path, commit=None))["git_commit"] != ""  # overwrite in place; commit looked up
+
+
+def test_results_file_has_the_umask_mode(tmp_path):
+    """results.json is readable by others as every other file of a run (a temp file from mkstemp would be 0600)."""
+    old = os.umask(0o022)
+    try:
+        path = _write(tmp_path / "results.json")
+        assert stat.S_IMODE(path.stat().st_mode) == 0o644
+        os.umask(0o077)
+        assert stat.S_IMODE(_write(tmp_path / "private.json").stat().st_mode) == 0o600
+    finally:
+        os.umask(old)
 
 
 def test_results_failed_write_keeps_old_file(tmp_path):

@@ -68,3 +68,28 @@ def test_record_of_another_episode_is_rejected():
         env.reset(options={"replay": record})
     with pytest.raises(ValueError, match="not an EpisodeReplay record"):
         env.reset(options={"replay": {"seed": 1}})
+
+
+def test_discounted_return_is_the_sum_of_discounted_rewards_and_survives_a_replay():
+    def make_discounted():
+        env = gym.make("BipedalWalkerTerrain-v0", max_episode_steps=80, params=(2.5, 0.1, 0.0))
+        return envs.EpisodeReplay(envs.DiscountedReturn(env, gamma=0.9))
+
+    actions = np.random.default_rng(1).uniform(-1, 1, size=(80, 4)).astype(np.float32)
+    env = make_discounted()
+    env.reset(seed=5)
+    rewards, info, k = [], {}, 0
+    while "discounted_return" not in info:
+        _, r, _, _, info = env.step(actions[k])
+        rewards.append(float(r))
+        k += 1
+        if k == 30:  # mid-episode: rebuild a second env from the record, as a resume does
+            other = make_discounted()
+            other.reset(options={"replay": env.record})
+    assert info["discounted_return"] == pytest.approx(sum(r * 0.9**t for t, r in enumerate(rewards)), rel=1e-12)
+    assert k >= 30, "the episode ended before the replay point"
+    for t in range(30, k):
+        _, _, _, _, other_info = other.step(actions[t])
+    assert other_info["discounted_return"] == info["discounted_return"]
+    with pytest.raises(ValueError, match="gamma"):
+        envs.DiscountedReturn(env, gamma=0.0)

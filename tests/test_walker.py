@@ -295,3 +295,18 @@ def test_rgb_array_shows_pits_and_slope():
     assert flat.shape == (400, 600, 3) and flat.dtype == np.uint8
     assert np.abs(frames[(2.5, 1.0, 0.0)].astype(int) - flat).mean() > 0.5
     assert np.abs(frames[(2.5, 0.0, 0.1)].astype(int) - flat).mean() > 0.5
+
+
+@pytest.mark.parametrize("psi, seed", [((3.0, 0.2, 0.0), 14), ((2.5, 0.1, 0.005), 15)])
+def test_a_pit_fall_counts_its_pit_as_encountered(psi, seed):
+    """gymnasium's heuristic walker lands in a pit just before the encounter rule would count it, on these courses."""
+    from gymnasium.envs.box2d.bipedal_walker import BipedalWalkerHeuristics
+
+    env, controller = envs.BipedalWalkerTerrain(), BipedalWalkerHeuristics()
+    obs, info = env.reset(seed=seed, options={"params": psi})
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(controller.step_heuristic(obs["state"]))
+        assert info["pit_falls"] <= info["pits_encountered"] <= info["pits"]
+        done = terminated or truncated
+    assert info["failure"] == "pit" and info["pit_falls"] == 1
