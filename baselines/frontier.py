@@ -1,4 +1,5 @@
 # Frontier curriculum (Reparam on the window (psi_t - Delta, psi_t)) + PPO on --env carracing|walker. See README "Baselines".
+import atexit
 import math
 import multiprocessing
 import os
@@ -82,14 +83,13 @@ class Args:
     run_name: Optional[str] = None
     """name of the run directory (default: `{env}__{method}__{seed}__{timestamp}`)"""
     resume: Optional[str] = None
-    """continue the run saved in this `last.pt` (its saved arguments are used; only --total-timesteps is taken from
-    the command line)"""
+    """continue the run saved in this `last.pt` with its saved arguments (and --total-timesteps where given)"""
 
     # Algorithm specific arguments
     env_id: Optional[str] = None
     """the id of the environment (default: carracing CarRacingObstacles-v0, walker BipedalWalkerTerrain-v0)"""
-    total_timesteps: int = 1_000_000
-    """total timesteps of the experiments"""
+    total_timesteps: Optional[int] = None
+    """total timesteps of the experiments (default 1M; a resumed run keeps its own unless this is given)"""
     learning_rate: Optional[float] = None
     """the learning rate of the optimizer (default: carracing 5e-4, walker 3e-4; paper tables 3-4)"""
     num_envs: int = 4
@@ -174,16 +174,17 @@ def check_args(args):
     """Reject impossible settings with one clear line instead of a traceback deep in the loop."""
     name, batch_size = env_name(args), args.num_envs * args.num_steps
     n_eval, n_test = len(envs.eval_set(name)), len(envs.test_set(name))
-    positive = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "learning_rate", "clip_coef"]
-    positive += ["max_grad_norm", "eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq"]
+    positive = ["num_envs", "num_steps", "num_minibatches", "update_epochs", "learning_rate", "clip_coef", "max_grad_norm"]
+    positive += ["eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq"]
     checks = [(f"--{n} must be > 0", getattr(args, n) > 0, getattr(args, n)) for n in [*positive, "torch_threads"]]
     checks += [(f"--{n} must be in (0, 1]", 0 < getattr(args, n) <= 1, getattr(args, n)) for n in ["gamma", "gae_lambda"]]
     checks += [(f"--{n} must be >= 0", getattr(args, n) >= 0, getattr(args, n)) for n in ["ent_coef", "vf_coef"]]
-    limit = args.max_episode_steps
+    limit, total = args.max_episode_steps, args.total_timesteps
     checks += [
-        (
-            f"--num-minibatches must be <= the batch size {batch_size}",
-            args.num_minibatches <= batch_size,
+        ("--total-timesteps must be > 0", total is None or total > 0, total),  # None: 1M, or a resumed run's own
+        (  # advantage normalisation takes a std over the minibatch: one sample would give NaN
+            f"--num-minibatches must be <= {batch_size // 2} (batch size {batch_size}: minibatches of >= 2 samples)",
+            2 * args.num_minibatches <= batch_size,
             args.num_minibatches,
         ),
         ("--max-episode-steps must be > 0", limit is None or limit > 0, limit),
@@ -199,12 +200,12 @@ def check_args(args):
             raise UsageError(f"{message.replace('_', '-')}, got {value}")
 
 
-def make_env(env_id, max_episode_steps):
+def make_env(env_id, max_episode_steps, gamma):
     def thunk():
         if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is the trainer's to handle
             signal.signal(signal.SIGINT, signal.SIG_IGN)
         env = gym.make(env_id, **({} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}))
-        env = gym.wrappers.RecordEpisodeStatistics(env)
+        env = envs.DiscountedReturn(gym.wrappers.RecordEpisodeStatistics(env), gamma)
         return envs.EpisodeReplay(env)  # records (seed, psi, actions): a resumed run continues exactly
 
     return thunk
@@ -214,6 +215,23 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
     torch.nn.init.orthogonal_(layer.weight, std)
     torch.nn.init.constant_(layer.bias, bias_const)
     return layer
+
+
+def compute_gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
+    """GAE(lambda) advantages and returns of a (num_steps, num_envs) rollout. dones[t] = 1 where obs t began a new
+    episode, so nothing flows back across an episode's end; a truncation's bootstrap is already in its reward."""
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    for t in reversed(range(len(rewards))):
+        if t == len(rewards) - 1:
+            nextnonterminal = 1.0 - next_done
+            nextvalues = next_value
+        else:
+            nextnonterminal = 1.0 - dones[t + 1]
+            nextvalues = values[t + 1]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
 
 
 # === end of shared block 1 ===
@@ -259,8 +277,8 @@ class MLPAgent(nn.Module):
 
 
 class CNNAgent(nn.Module):
-    """Multi-input actor-critic (paper §3.1): a Nature CNN on the image and a small MLP on psi, concatenated, then
-    actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi."""
+    """Multi-input actor-critic (paper §4.1 and Appendix A): a Nature CNN on the image and a small MLP on psi,
+    concatenated, then actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi."""
 
     def __init__(self, obs_space, action_space):
         super().__init__()
@@ -384,7 +402,7 @@ class Curriculum:
         z = self.rng.random((k, len(self.psi_t)))
         return frontier_window(self.psi_t, z, self.delta, self.psi_min, self.psi_max)
 
-    def record_episode(self, psi, episodic_return, x0):
+    def record_episode(self, psi, episodic_return, discounted_return, x0):
         pass  # Frontier adapts from the value function only
 
     def update(self, agent, b_x, b_psi, iteration, num_iterations):
@@ -452,6 +470,14 @@ def load_checkpoint(path):
         raise UsageError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from None
 
 
+def checkpoint_note(run_dir):
+    """What a run stopped by an error can continue from, for its error message."""
+    path = os.path.join(run_dir, "last.pt")
+    if not os.path.exists(path):
+        return f"no checkpoint was written yet (last.pt comes every --checkpoint-freq updates) in {run_dir}"
+    return f"the last good checkpoint is {path} (step {load_checkpoint(path)['global_step']})"
+
+
 def policy(agent, device, obs_key):
     """The deterministic policy obs -> actions (mean action), for evaluation."""
 
@@ -503,14 +529,13 @@ def main(args):
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume)
         runs_dir, run_name = os.path.split(os.path.dirname(os.path.abspath(args.resume)))  # wherever the run now lies
-        overrides = {
-            "resume": args.resume,
-            "total_timesteps": args.total_timesteps,
-            "runs_dir": runs_dir,
-            "run_name": run_name,
-        }
+        overrides = {"resume": args.resume, "runs_dir": runs_dir, "run_name": run_name}
+        if args.total_timesteps is not None:  # given with --resume: the run is extended (or shortened)
+            overrides["total_timesteps"] = args.total_timesteps
         args = Args(**{**ckpt["args"], **overrides})
     args = fill_defaults(args)
+    if args.total_timesteps is None:
+        args.total_timesteps = 1_000_000  # the paper's 1M steps per run
     check_args(args)
     name = env_name(args)
     obs_key = envs.OBS_KEYS[name]  # the observation x ("state" or "image"); psi is obs["params"]
@@ -521,6 +546,7 @@ def main(args):
     run_dir = os.path.join(args.runs_dir, args.run_name)
     os.makedirs(run_dir, exist_ok=True)
     writer = SummaryWriter(run_dir)
+    atexit.register(writer.close)  # every exit, an error's included, flushes the TensorBoard events
     if ckpt is None:
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
 
@@ -534,7 +560,7 @@ def main(args):
 
     # env setup
     vec_cls = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
-    env_fns = [make_env(args.env_id, args.max_episode_steps) for _ in range(args.num_envs)]
+    env_fns = [make_env(args.env_id, args.max_episode_steps, args.gamma) for _ in range(args.num_envs)]
     vec = vec_cls(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     assert isinstance(vec.single_action_space, gym.spaces.Box), "only continuous action space is supported"
     x_space, psi_space = vec.single_observation_space[obs_key], vec.single_observation_space["params"]
@@ -557,9 +583,10 @@ def main(args):
 
     # TRY NOT TO MODIFY: start the game (or rebuild it exactly from the checkpoint)
     global_step, start_iteration, progress = 0, 1, {"eval_curve": [], "curriculum_curve": [], "best": None, "train_time": 0.0}
+    vec.set_attr("next_params", list(curriculum.sample(args.num_envs)))  # psi of each env's first episode
+    next_obs, _ = vec.reset(seed=args.seed)
     queued = curriculum.sample(args.num_envs)  # psi of each env's next episode (taken at its autoreset)
     vec.set_attr("next_params", list(queued))
-    next_obs, _ = vec.reset(seed=args.seed)
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -656,7 +683,8 @@ def main(args):
                     ep_return, ep_length = float(final_info["episode"]["r"][i]), int(final_info["episode"]["l"][i])
                     writer.add_scalar("charts/episodic_return", ep_return, global_step)
                     writer.add_scalar("charts/episodic_length", ep_length, global_step)
-                    curriculum.record_episode(final_info["params"][i], ep_return, episode_x0[i])
+                    disc_return = float(final_info["discounted_return"][i])
+                    curriculum.record_episode(final_info["params"][i], ep_return, disc_return, episode_x0[i])
                     episode_x0[i] = next_obs[obs_key][i].copy()
                     progress["last_return"] = ep_return
                 queued[next_done_np] = curriculum.sample(int(next_done_np.sum()))
@@ -668,18 +696,7 @@ def main(args):
             next_value = agent.get_value(
                 torch.as_tensor(next_obs[obs_key], device=device), torch.as_tensor(next_obs["params"], device=device)
             ).reshape(1, -1)
-            advantages = torch.zeros_like(rewards).to(device)
-            lastgaelam = 0
-            for t in reversed(range(args.num_steps)):
-                if t == args.num_steps - 1:
-                    nextnonterminal = 1.0 - next_done
-                    nextvalues = next_value
-                else:
-                    nextnonterminal = 1.0 - dones[t + 1]
-                    nextvalues = values[t + 1]
-                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
-                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
-            returns = advantages + values
+            advantages, returns = compute_gae(rewards, values, dones, next_value, next_done, args.gamma, args.gae_lambda)
 
         # flatten the batch
         b_x = obs_x.reshape((-1,) + x_space.shape)
@@ -720,9 +737,9 @@ def main(args):
                     v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
                     v_clipped = b_values[mb_inds] + torch.clamp(newvalue - b_values[mb_inds], -args.clip_coef, args.clip_coef)
                     v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
-                    v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
-                else:
-                    v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean()
+                    v_loss = torch.max(v_loss_unclipped, v_loss_clipped).mean()
+                else:  # the plain MSE, as SB3 (whose defaults these are); CleanRL halves it
+                    v_loss = ((newvalue - b_returns[mb_inds]) ** 2).mean()
 
                 entropy_loss = entropy.mean()
                 loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
@@ -736,7 +753,8 @@ def main(args):
                 break
 
         if not all(torch.isfinite(v).all() for v in (loss, b_values, *agent.parameters())):
-            raise FloatingPointError(f"non-finite loss, values or weights after the update at step {global_step}")
+            msg = f"non-finite loss, values or weights after the update at step {global_step}"
+            raise FloatingPointError(f"{msg}; {checkpoint_note(run_dir)}")
         y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
         var_y = np.var(y_true)
         explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
@@ -744,7 +762,10 @@ def main(args):
 
         # CURRICULUM: move psi_t with the value's gradient, then give the envs' next episodes the new bounds
         t0 = time.time()
-        cur_log = curriculum.update(agent, b_x, b_psi, iteration, args.num_iterations)
+        try:
+            cur_log = curriculum.update(agent, b_x, b_psi, iteration, args.num_iterations)
+        except FloatingPointError as e:
+            raise FloatingPointError(f"{e}; {checkpoint_note(run_dir)}") from None
         queued = curriculum.sample(args.num_envs)
         vec.set_attr("next_params", list(queued))
         summary = curriculum.summary()
@@ -826,8 +847,8 @@ if __name__ == "__main__":
     except UsageError as e:
         print(f"{script}: error: {e}", file=sys.stderr)
         sys.exit(2)
-    except FloatingPointError as e:  # the NaN guard: last.pt still holds the last good state
-        sys.exit(f"{script}: error: {e}; the last good checkpoint is the run's last.pt")
+    except FloatingPointError as e:  # the NaN guard: its message says which checkpoint holds the last good state
+        sys.exit(f"{script}: error: {e}")
     except KeyboardInterrupt:  # a second Ctrl-C: last.pt is the last one written (every --checkpoint-freq updates)
         sys.exit(f"{script}: interrupted; continue with --resume <run dir>/last.pt")
 # === end of shared block 2 ===

@@ -1,4 +1,5 @@
 # SPRL (self-paced deep RL, Klink et al. 2020) + PPO on --env carracing|walker. See README "Baselines".
+import atexit
 import math
 import multiprocessing
 import os
@@ -64,14 +65,13 @@ class Args:
     run_name: Optional[str] = None
     """name of the run directory (default: `{env}__{method}__{seed}__{timestamp}`)"""
     resume: Optional[str] = None
-    """continue the run saved in this `last.pt` (its saved arguments are used; only --total-timesteps is taken from
-    the command line)"""
+    """continue the run saved in this `last.pt` with its saved arguments (and --total-timesteps where given)"""
 
     # Algorithm specific arguments
     env_id: Optional[str] = None
     """the id of the environment (default: carracing CarRacingObstacles-v0, walker BipedalWalkerTerrain-v0)"""
-    total_timesteps: int = 1_000_000
-    """total timesteps of the experiments"""
+    total_timesteps: Optional[int] = None
+    """total timesteps of the experiments (default 1M; a resumed run keeps its own unless this is given)"""
     learning_rate: Optional[float] = None
     """the learning rate of the optimizer (default: carracing 5e-4, walker 3e-4; paper tables 3-4)"""
     num_envs: int = 4
@@ -157,16 +157,17 @@ def check_args(args):
     """Reject impossible settings with one clear line instead of a traceback deep in the loop."""
     name, batch_size = env_name(args), args.num_envs * args.num_steps
     n_eval, n_test = len(envs.eval_set(name)), len(envs.test_set(name))
-    positive = ["total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "learning_rate", "clip_coef"]
-    positive += ["max_grad_norm", "eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq"]
+    positive = ["num_envs", "num_steps", "num_minibatches", "update_epochs", "learning_rate", "clip_coef", "max_grad_norm"]
+    positive += ["eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq"]
     checks = [(f"--{n} must be > 0", getattr(args, n) > 0, getattr(args, n)) for n in [*positive, "torch_threads"]]
     checks += [(f"--{n} must be in (0, 1]", 0 < getattr(args, n) <= 1, getattr(args, n)) for n in ["gamma", "gae_lambda"]]
     checks += [(f"--{n} must be >= 0", getattr(args, n) >= 0, getattr(args, n)) for n in ["ent_coef", "vf_coef"]]
-    limit = args.max_episode_steps
+    limit, total = args.max_episode_steps, args.total_timesteps
     checks += [
-        (
-            f"--num-minibatches must be <= the batch size {batch_size}",
-            args.num_minibatches <= batch_size,
+        ("--total-timesteps must be > 0", total is None or total > 0, total),  # None: 1M, or a resumed run's own
+        (  # advantage normalisation takes a std over the minibatch: one sample would give NaN
+            f"--num-minibatches must be <= {batch_size // 2} (batch size {batch_size}: minibatches of >= 2 samples)",
+            2 * args.num_minibatches <= batch_size,
             args.num_minibatches,
         ),
         ("--max-episode-steps must be > 0", limit is None or limit > 0, limit),
@@ -182,12 +183,12 @@ def check_args(args):
             raise UsageError(f"{message.replace('_', '-')}, got {value}")
 
 
-def make_env(env_id, max_episode_steps):
+def make_env(env_id, max_episode_steps, gamma):
     def thunk():
         if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is the trainer's to handle
             signal.signal(signal.SIGINT, signal.SIG_IGN)
         env = gym.make(env_id, **({} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}))
-        env = gym.wrappers.RecordEpisodeStatistics(env)
+        env = envs.DiscountedReturn(gym.wrappers.RecordEpisodeStatistics(env), gamma)
         return envs.EpisodeReplay(env)  # records (seed, psi, actions): a resumed run continues exactly
 
     return thunk
@@ -197,6 +198,23 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
     torch.nn.init.orthogonal_(layer.weight, std)
     torch.nn.init.constant_(layer.bias, bias_const)
     return layer
+
+
+def compute_gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
+    """GAE(lambda) advantages and returns of a (num_steps, num_envs) rollout. dones[t] = 1 where obs t began a new
+    episode, so nothing flows back across an episode's end; a truncation's bootstrap is already in its reward."""
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    for t in reversed(range(len(rewards))):
+        if t == len(rewards) - 1:
+            nextnonterminal = 1.0 - next_done
+            nextvalues = next_value
+        else:
+            nextnonterminal = 1.0 - dones[t + 1]
+            nextvalues = values[t + 1]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
 
 
 # === end of shared block 1 ===
@@ -242,8 +260,8 @@ class MLPAgent(nn.Module):
 
 
 class CNNAgent(nn.Module):
-    """Multi-input actor-critic (paper §3.1): a Nature CNN on the image and a small MLP on psi, concatenated, then
-    actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi."""
+    """Multi-input actor-critic (paper §4.1 and Appendix A): a Nature CNN on the image and a small MLP on psi,
+    concatenated, then actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi."""
 
     def __init__(self, obs_space, action_space):
         super().__init__()
@@ -326,22 +344,39 @@ def gauss_kl(mu0, log_std0, mu1, log_std1):
     return (log_std1 - log_std0 + ((2 * log_std0).exp() + (mu0 - mu1) ** 2) / (2 * (2 * log_std1).exp()) - 0.5).sum(-1)
 
 
-def sprl_objective(mu, log_std, c, v, logp_old, alpha, target):
-    """The objective of SPDL's context update (Klink et al. 2020), importance-sampled over the N episodes since the last
-    update: J = 1/N sum_i exp(log p_new(c_i) - log p_old(c_i)) V(x0_i, c_i) - alpha KL(p_new || target)."""
-    return (torch.exp(gauss_log_prob(c, mu, log_std) - logp_old) * v).mean() - alpha * gauss_kl(mu, log_std, *target)
+def box_log_prob(c, mu, log_std):
+    """log q(c) of the sampler: N(mu, diag sigma^2) truncated to [0, 1]^d (rejection sampling), i.e. the Gaussian's
+    log-density minus log P(N in [0, 1]^d) = sum_j log(Phi((1 - mu_j) / sigma_j) - Phi(-mu_j / sigma_j))."""
+    sigma = log_std.exp()
+    mass = (torch.special.ndtr((1 - mu) / sigma) - torch.special.ndtr(-mu / sigma)).clamp(min=1e-300)
+    return gauss_log_prob(c, mu, log_std) - mass.log().sum(-1)
 
 
-def sprl_step(mu, log_std, c, v, alpha, target, eps, std_lower_bound, backtracks=10):
+def sprl_objective(mu, log_std, c, v, logp_behaviour, alpha, target):
+    """The objective of SPDL's context update (Klink et al. 2020), importance-sampled over the N episodes since the
+    last update: J = 1/N sum_i q_new(c_i) / q_b(c_i) (V_i - mean(V)) - alpha KL(p_new || target).
+
+    Two deliberate deviations from SPDL's code (docs/design.md). The ratio's denominator q_b is the density that
+    actually drew episode i (an episode can start before the previous update), and both densities are the sampler's
+    truncated ones. And V_i - mean(V) is a control variate: E_b[q_new / q_b] = 1, so it leaves the estimate unbiased,
+    but it makes J invariant to a constant shift of V. Without it a critic that is still negative everywhere (early
+    training) is maximised by moving density away from the sampled episodes, out of [0, 1]^d.
+    """
+    ratio = torch.exp(box_log_prob(c, mu, log_std) - logp_behaviour)
+    return (ratio * (v - v.mean())).mean() - alpha * gauss_kl(mu, log_std, *target)
+
+
+def sprl_step(mu, log_std, c, v, logp_behaviour, alpha, target, eps, std_lower_bound, backtracks=10):
     """One distribution update: maximise J (sprl_objective) s.t. KL(p_old || p_new) <= eps and sigma >= the bound.
 
     A natural-gradient trust-region step (TRPO style, as SPDL's original code): for theta = (mu, log sigma) the Fisher
     matrix of KL(p_old || p_theta) at p_old is diag(1 / sigma^2, 2), so the step F^-1 g sqrt(2 eps / g^T F^-1 g) of
     the quadratic model needs no conjugate gradient. A backtracking line search halves it until the closed-form KL is
-    <= eps and J improved; otherwise p_old is kept. float64 tensors in; returns (mu, log_std, kl_step, gain).
+    <= eps and J improved; otherwise p_old is kept. The mean is projected into [0, 1]^d and sigma onto its bound
+    (both only shrink the step, so the KL bound holds). float64 tensors in; returns (mu, log_std, kl_step, gain).
     """
-    d, logp_old = len(mu), gauss_log_prob(c, mu, log_std)
-    objective = lambda th: sprl_objective(th[:d], th[d:], c, v, logp_old, alpha, target)  # noqa: E731
+    d = len(mu)
+    objective = lambda th: sprl_objective(th[:d], th[d:], c, v, logp_behaviour, alpha, target)  # noqa: E731
     theta = torch.cat([mu, log_std]).requires_grad_(True)
     j_old = objective(theta)
     (g,) = torch.autograd.grad(j_old, theta)
@@ -350,6 +385,7 @@ def sprl_step(mu, log_std, c, v, alpha, target, eps, std_lower_bound, backtracks
     step = nat * torch.sqrt(2 * eps / (g @ nat).clamp(min=1e-300))
     for _ in range(backtracks):
         new = theta.detach() + step
+        new[:d] = new[:d].clamp(0, 1)  # the mean stays in the box (outside it the sampler mostly clips); KL only drops
         new[d:] = new[d:].clamp(min=math.log(std_lower_bound))  # the std lower bound
         kl, gain = float(gauss_kl(mu, log_std, new[:d], new[d:])), float(objective(new) - j_old)
         if kl <= eps and gain > 0:  # both (SPDL's code accepts a worse J when the KL holds)
@@ -373,7 +409,8 @@ class Curriculum:
         self.eps, self.zeta, self.std_lower_bound = args.kl_eps, args.zeta, args.std_lower_bound
         self.alpha_offset, self.update_offset, self.min_episodes = args.alpha_offset, args.update_offset, args.min_episodes
         self.rng = np.random.default_rng(args.seed)
-        self.episodes = []  # (psi, return, x0) of the episodes finished since the last distribution update
+        self.episodes = []  # (psi, discounted return, x0, behaviour (mu, log_std)) since the last distribution update
+        self.drawn_by = {}  # psi (as float32 bytes: the env reports psi in float32) -> the [(mu, log_std)] that drew it
         self.n_updates, self.alpha = 0, 0.0
 
     def normalise(self, psi):
@@ -390,18 +427,32 @@ class Curriculum:
             if not outside.any():
                 break
             c[outside] = draw(int(outside.sum()))
-        return np.clip(self.psi_min + np.clip(c, 0, 1) * (self.psi_max - self.psi_min), self.psi_min, self.psi_max)
+        psi = np.clip(self.psi_min + np.clip(c, 0, 1) * (self.psi_max - self.psi_min), self.psi_min, self.psi_max)
+        for row in psi:  # the importance ratio needs the density each episode was drawn from
+            self.drawn_by.setdefault(row.astype(np.float32).tobytes(), []).append((self.mu.copy(), self.log_std.copy()))
+        for key in list(self.drawn_by)[: -self.max_episodes]:  # draws never started (the queue was redrawn) go
+            del self.drawn_by[key]
+        return psi
 
-    def record_episode(self, psi, episodic_return, x0):
-        self.episodes.append((np.array(psi, dtype=np.float64), float(episodic_return), np.array(x0)))
+    def record_episode(self, psi, episodic_return, discounted_return, x0):
+        key = np.asarray(psi, dtype=np.float32).tobytes()
+        if not self.drawn_by.get(key):
+            raise RuntimeError(f"SPRL: an episode with psi {psi} that this curriculum did not draw")
+        behaviour = self.drawn_by[key].pop(0)  # equal psi (clipped draws): the oldest draw
+        if not self.drawn_by[key]:
+            del self.drawn_by[key]
+        psi = np.array(psi, dtype=np.float64)
+        self.episodes.append((psi, float(discounted_return), np.array(x0), behaviour))
         del self.episodes[: -self.max_episodes]
 
     def update(self, agent, b_x, b_psi, iteration, num_iterations):
         log = {"updated": 0.0, "n_episodes": float(len(self.episodes)), "alpha": self.alpha, "kl_step": 0.0, "gain": 0.0}
+        if self.episodes:  # the share of episodes at exactly psi_min: where rejection sampling had to clip everything
+            log["at_psi_min"] = float(np.mean([np.all(e[0] == self.psi_min) for e in self.episodes]))
         if iteration <= self.update_offset or len(self.episodes) < self.min_episodes:
             return log  # too early or too few episodes: keep p, keep collecting
         psi = np.stack([e[0] for e in self.episodes])
-        returns = np.array([e[1] for e in self.episodes])
+        returns = np.array([e[1] for e in self.episodes])  # discounted: on the scale of V
         x0 = torch.as_tensor(np.stack([e[2] for e in self.episodes]), dtype=b_x.dtype, device=b_x.device)
         with torch.no_grad():  # V(x0_i, c_i): the current critic at each episode's initial observation
             v = agent.get_value(x0, torch.as_tensor(psi, dtype=torch.float32, device=b_x.device)).flatten()
@@ -409,13 +460,13 @@ class Curriculum:
         if not torch.isfinite(v).all():
             raise FloatingPointError(f"non-finite value estimates in the SPRL update at iteration {iteration}")
         # SPDL's alpha schedule: 0 for the first alpha_offset updates, then alpha KL(p || target) = zeta x the mean
-        # (undiscounted) episodic return, capped at 1e5 as SPDL; a negative mean return gives alpha = 0 (no target pull)
+        # discounted return, capped at 1e5 as SPDL; a negative mean return gives alpha = 0 (no target pull)
         if self.n_updates >= self.alpha_offset:
             self.alpha = min(self.zeta * max(float(returns.mean()), 0.0) / max(self.kl_to_target(), 1e-10), 1e5)
+        c = f64(self.normalise(psi))
+        logp_b = torch.stack([box_log_prob(c[i], f64(e[3][0]), f64(e[3][1])) for i, e in enumerate(self.episodes)])
         old, target = (f64(self.mu), f64(self.log_std)), tuple(map(f64, self.target))
-        mu, log_std, kl, gain = sprl_step(
-            *old, f64(self.normalise(psi)), v, self.alpha, target, self.eps, self.std_lower_bound
-        )
+        mu, log_std, kl, gain = sprl_step(*old, c, v, logp_b, self.alpha, target, self.eps, self.std_lower_bound)
         self.mu, self.log_std = mu.numpy().copy(), log_std.numpy().copy()
         if not (np.all(np.isfinite(self.mu)) and np.all(np.isfinite(self.log_std))):
             raise FloatingPointError(f"non-finite SPRL distribution mu={self.mu}, log_std={self.log_std}")
@@ -442,14 +493,16 @@ class Curriculum:
             "log_std": self.log_std.tolist(),
             "n_updates": self.n_updates,
             "alpha": self.alpha,
-            "episodes": [(p.copy(), r, x.copy()) for p, r, x in self.episodes],
+            "episodes": [(p.copy(), r, x.copy(), (b[0].copy(), b[1].copy())) for p, r, x, b in self.episodes],
+            "drawn_by": [(k, [(m.copy(), s.copy()) for m, s in v]) for k, v in self.drawn_by.items()],
             "rng": self.rng.bit_generator.state,
         }
 
     def load_state_dict(self, state):
         self.mu, self.log_std = np.array(state["mu"], dtype=np.float64), np.array(state["log_std"], dtype=np.float64)
         self.n_updates, self.alpha = state["n_updates"], state["alpha"]
-        self.episodes = [(np.array(p), r, np.array(x)) for p, r, x in state["episodes"]]
+        self.episodes = [(np.array(p), r, np.array(x), (np.array(b[0]), np.array(b[1]))) for p, r, x, b in state["episodes"]]
+        self.drawn_by = {k: [(np.array(m), np.array(s)) for m, s in v] for k, v in state["drawn_by"]}
         self.rng.bit_generator.state = state["rng"]
 
 
@@ -480,6 +533,14 @@ def load_checkpoint(path):
         return torch.load(path, map_location="cpu", weights_only=False)  # our own file: it holds RNG states and args
     except Exception as e:  # a truncated or foreign file: say which and why, not a pickle traceback
         raise UsageError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from None
+
+
+def checkpoint_note(run_dir):
+    """What a run stopped by an error can continue from, for its error message."""
+    path = os.path.join(run_dir, "last.pt")
+    if not os.path.exists(path):
+        return f"no checkpoint was written yet (last.pt comes every --checkpoint-freq updates) in {run_dir}"
+    return f"the last good checkpoint is {path} (step {load_checkpoint(path)['global_step']})"
 
 
 def policy(agent, device, obs_key):
@@ -533,14 +594,13 @@ def main(args):
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume)
         runs_dir, run_name = os.path.split(os.path.dirname(os.path.abspath(args.resume)))  # wherever the run now lies
-        overrides = {
-            "resume": args.resume,
-            "total_timesteps": args.total_timesteps,
-            "runs_dir": runs_dir,
-            "run_name": run_name,
-        }
+        overrides = {"resume": args.resume, "runs_dir": runs_dir, "run_name": run_name}
+        if args.total_timesteps is not None:  # given with --resume: the run is extended (or shortened)
+            overrides["total_timesteps"] = args.total_timesteps
         args = Args(**{**ckpt["args"], **overrides})
     args = fill_defaults(args)
+    if args.total_timesteps is None:
+        args.total_timesteps = 1_000_000  # the paper's 1M steps per run
     check_args(args)
     name = env_name(args)
     obs_key = envs.OBS_KEYS[name]  # the observation x ("state" or "image"); psi is obs["params"]
@@ -551,6 +611,7 @@ def main(args):
     run_dir = os.path.join(args.runs_dir, args.run_name)
     os.makedirs(run_dir, exist_ok=True)
     writer = SummaryWriter(run_dir)
+    atexit.register(writer.close)  # every exit, an error's included, flushes the TensorBoard events
     if ckpt is None:
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
 
@@ -564,7 +625,7 @@ def main(args):
 
     # env setup
     vec_cls = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
-    env_fns = [make_env(args.env_id, args.max_episode_steps) for _ in range(args.num_envs)]
+    env_fns = [make_env(args.env_id, args.max_episode_steps, args.gamma) for _ in range(args.num_envs)]
     vec = vec_cls(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     assert isinstance(vec.single_action_space, gym.spaces.Box), "only continuous action space is supported"
     x_space, psi_space = vec.single_observation_space[obs_key], vec.single_observation_space["params"]
@@ -587,9 +648,10 @@ def main(args):
 
     # TRY NOT TO MODIFY: start the game (or rebuild it exactly from the checkpoint)
     global_step, start_iteration, progress = 0, 1, {"eval_curve": [], "curriculum_curve": [], "best": None, "train_time": 0.0}
+    vec.set_attr("next_params", list(curriculum.sample(args.num_envs)))  # psi of each env's first episode
+    next_obs, _ = vec.reset(seed=args.seed)
     queued = curriculum.sample(args.num_envs)  # psi of each env's next episode (taken at its autoreset)
     vec.set_attr("next_params", list(queued))
-    next_obs, _ = vec.reset(seed=args.seed)
     if ckpt is not None:
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -686,7 +748,8 @@ def main(args):
                     ep_return, ep_length = float(final_info["episode"]["r"][i]), int(final_info["episode"]["l"][i])
                     writer.add_scalar("charts/episodic_return", ep_return, global_step)
                     writer.add_scalar("charts/episodic_length", ep_length, global_step)
-                    curriculum.record_episode(final_info["params"][i], ep_return, episode_x0[i])
+                    disc_return = float(final_info["discounted_return"][i])
+                    curriculum.record_episode(final_info["params"][i], ep_return, disc_return, episode_x0[i])
                     episode_x0[i] = next_obs[obs_key][i].copy()
                     progress["last_return"] = ep_return
                 queued[next_done_np] = curriculum.sample(int(next_done_np.sum()))
@@ -698,18 +761,7 @@ def main(args):
             next_value = agent.get_value(
                 torch.as_tensor(next_obs[obs_key], device=device), torch.as_tensor(next_obs["params"], device=device)
             ).reshape(1, -1)
-            advantages = torch.zeros_like(rewards).to(device)
-            lastgaelam = 0
-            for t in reversed(range(args.num_steps)):
-                if t == args.num_steps - 1:
-                    nextnonterminal = 1.0 - next_done
-                    nextvalues = next_value
-                else:
-                    nextnonterminal = 1.0 - dones[t + 1]
-                    nextvalues = values[t + 1]
-                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
-                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
-            returns = advantages + values
+            advantages, returns = compute_gae(rewards, values, dones, next_value, next_done, args.gamma, args.gae_lambda)
 
         # flatten the batch
         b_x = obs_x.reshape((-1,) + x_space.shape)
@@ -750,9 +802,9 @@ def main(args):
                     v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
                     v_clipped = b_values[mb_inds] + torch.clamp(newvalue - b_values[mb_inds], -args.clip_coef, args.clip_coef)
                     v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
-                    v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
-                else:
-                    v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean()
+                    v_loss = torch.max(v_loss_unclipped, v_loss_clipped).mean()
+                else:  # the plain MSE, as SB3 (whose defaults these are); CleanRL halves it
+                    v_loss = ((newvalue - b_returns[mb_inds]) ** 2).mean()
 
                 entropy_loss = entropy.mean()
                 loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
@@ -766,7 +818,8 @@ def main(args):
                 break
 
         if not all(torch.isfinite(v).all() for v in (loss, b_values, *agent.parameters())):
-            raise FloatingPointError(f"non-finite loss, values or weights after the update at step {global_step}")
+            msg = f"non-finite loss, values or weights after the update at step {global_step}"
+            raise FloatingPointError(f"{msg}; {checkpoint_note(run_dir)}")
         y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
         var_y = np.var(y_true)
         explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
@@ -774,7 +827,10 @@ def main(args):
 
         # CURRICULUM: move psi_t with the value's gradient, then give the envs' next episodes the new bounds
         t0 = time.time()
-        cur_log = curriculum.update(agent, b_x, b_psi, iteration, args.num_iterations)
+        try:
+            cur_log = curriculum.update(agent, b_x, b_psi, iteration, args.num_iterations)
+        except FloatingPointError as e:
+            raise FloatingPointError(f"{e}; {checkpoint_note(run_dir)}") from None
         queued = curriculum.sample(args.num_envs)
         vec.set_attr("next_params", list(queued))
         summary = curriculum.summary()
@@ -856,8 +912,8 @@ if __name__ == "__main__":
     except UsageError as e:
         print(f"{script}: error: {e}", file=sys.stderr)
         sys.exit(2)
-    except FloatingPointError as e:  # the NaN guard: last.pt still holds the last good state
-        sys.exit(f"{script}: error: {e}; the last good checkpoint is the run's last.pt")
+    except FloatingPointError as e:  # the NaN guard: its message says which checkpoint holds the last good state
+        sys.exit(f"{script}: error: {e}")
     except KeyboardInterrupt:  # a second Ctrl-C: last.pt is the last one written (every --checkpoint-freq updates)
         sys.exit(f"{script}: interrupted; continue with --resume <run dir>/last.pt")
 # === end of shared block 2 ===

@@ -169,7 +169,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     args = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1"]
     run(args, tmp_path, "whole")
     last = kill_after_first_checkpoint(SCRIPT, args, tmp_path, "killed")
-    out = run(["--resume", str(last), "--total-timesteps", "4000"], tmp_path, "ignored-on-resume")
+    out = run(["--resume", str(last)], tmp_path, "ignored-on-resume")  # no --total-timesteps: the run's own 4000
     assert "resumed" in out.stdout
     whole = envs.read_results(tmp_path / "whole" / "results.json")
     resumed = envs.read_results(tmp_path / "killed" / "results.json")
@@ -183,7 +183,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     "bad, needle",
     [
         (["--num-envs", "0"], "--num-envs must be > 0, got 0"),
-        (["--num-minibatches", "2000"], "--num-minibatches must be <= the batch size 1000, got 2000"),
+        (["--num-minibatches", "501"], "--num-minibatches must be <= 500 (batch size 1000: minibatches of >= 2"),
         (["--curriculum-lr-ratio", "1", "2"], "--curriculum-lr-ratio needs 3"),
         (["--init-bound", "2.5", "0.5", "0.0"], "rho=0.5 is outside the curriculum range [0, 0.2]"),
         (["--beta", "-1"], "--beta must be >= 0"),
@@ -228,3 +228,52 @@ def test_ctrl_c_finishes_the_update_writes_last_pt_and_resumes(tmp_path):
     assert 1000 <= step < 6000
     run(["--resume", str(last), "--total-timesteps", "6000"], tmp_path, "ignored")
     assert envs.read_results(tmp_path / "run" / "results.json")["curriculum_curve"][-1][0] == 6000
+
+
+def test_every_training_episode_draws_psi_from_the_curriculum(rp, tmp_path, monkeypatch):
+    """The first reset consumes the queued psi: each env's second episode must get a fresh draw, not the default."""
+    seen = []
+    real = rp.Curriculum.record_episode
+    monkeypatch.setattr(rp.Curriculum, "record_episode", lambda self, psi, *a: seen.append(psi.copy()) or real(self, psi, *a))
+    args = rp.Args(total_timesteps=1000, eval_episodes=1, test_episodes=1, eval_envs=1, max_episode_steps=60, seed=4)
+    path = rp.main(rp.Args(**{**vars(args), "runs_dir": str(tmp_path), "run_name": "run"}))
+    bound = envs.read_results(path)["curriculum_curve"][-1][1]
+    assert len(seen) >= 12  # 250 steps on each of 4 envs, episodes of at most 60 steps
+    space = envs.param_space("walker")
+    upper = np.array([bound[f"upper_{n}"] for n in space.names], dtype=np.float32)
+    assert np.all(np.array(seen) <= upper) and np.all(np.array(seen) >= space.low.astype(np.float32))
+
+
+POISON = """
+import runpy, sys, torch
+real, calls = torch.nn.utils.clip_grad_norm_, [0]
+def poisoned(params, max_norm, *a, **k):  # NaN gradients from the {n}th minibatch on: the NaN guard must stop the run
+    params, calls[0] = list(params), calls[0] + 1
+    if calls[0] >= {n}:
+        for p in params:
+            p.grad.fill_(float("nan"))
+    return real(params, max_norm, *a, **k)
+torch.nn.utils.clip_grad_norm_ = poisoned
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+@pytest.mark.parametrize("first_bad_update", [1, 2])
+def test_nan_guard_names_what_exists_and_flushes_tensorboard(tmp_path, first_bad_update):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    n = 1 + (first_bad_update - 1) * 16 * 10  # 16 minibatches x 10 epochs per update
+    args = [*SMOKE, "--total-timesteps", "3000", "--checkpoint-freq", "1", "--runs-dir", str(tmp_path), "--run-name", "run"]
+    cmd = [sys.executable, "-c", POISON.replace("{n}", str(n)), str(SCRIPT), *args]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=300)
+    assert out.returncode == 1 and out.stderr.count("\n") == 1, out.stderr
+    assert f"non-finite loss, values or weights after the update at step {1000 * first_bad_update}" in out.stderr
+    last = tmp_path / "run" / "last.pt"
+    if first_bad_update == 1:
+        assert "no checkpoint was written yet" in out.stderr and not last.exists()
+    else:
+        assert f"the last good checkpoint is {last} (step 1000)" in out.stderr
+    events = EventAccumulator(str(tmp_path / "run"))
+    events.Reload()
+    assert events.Scalars("charts/episodic_return")  # written before the error and flushed at exit

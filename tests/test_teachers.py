@@ -87,7 +87,7 @@ def test_degenerate_data_gives_no_nan(ag):
     # the teacher on an all-equal history (same task, same return: ALP 0 everywhere)
     cur = ag.Curriculum(ag.Args(env="walker", seed=0, fit_rate=20, random_fraction=0.0))
     for _ in range(20):
-        cur.record_episode(np.array([2.5, 0.1, 0.005]), 10.0, None)
+        cur.record_episode(np.array([2.5, 0.1, 0.005]), 10.0, 10.0, None)
     assert cur.gmm is not None and np.all(np.isfinite(cur.gmm["covs"]))
     samples = cur.sample(50)
     assert np.all(np.isfinite(samples))
@@ -103,7 +103,7 @@ def test_alp_of_a_known_history(ag):
     cs += [[0.45, 0.5, 0.55], [0.9, 0.05, 0.9], [0.15, 0.15, 0.15]]
     returns = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 0.0, -5.0, 100.0]
     for c, r in zip(cs, returns):
-        cur.record_episode(sp.low + np.array(c) * (sp.high - sp.low), r, None)
+        cur.record_episode(sp.low + np.array(c) * (sp.high - sp.low), r, r, None)
     # no ALP for the first 6 episodes; then |r - r_nn| with nn the nearest previous task in [0, 1]^d
     expected = [0.0] * 6 + [abs(0.0 - 4.0), abs(-5.0 - 16.0), abs(100.0 - 32.0)]
     np.testing.assert_allclose(cur.alps[: cur.n], expected)
@@ -117,8 +117,8 @@ def test_alp_nearest_neighbour_is_taken_in_normalised_units(ag):
     # walker: rho spans 0.2 and s 0.01, so raw-unit distances would all but ignore s; the teacher normalises first
     cur = ag.Curriculum(ag.Args(env="walker", seed=0))
     for psi, r in [((2.0, 0.0, 0.0), 0.0), ((2.0, 0.1, 0.01), 50.0)] + [((3.0, 0.2, 0.0), 0.0)] * 4:
-        cur.record_episode(np.array(psi), r, None)
-    cur.record_episode(np.array([2.0, 0.0, 0.01]), 45.0, None)  # raw nn: (2, 0, 0); normalised nn: (2, 0.1, 0.01)
+        cur.record_episode(np.array(psi), r, r, None)
+    cur.record_episode(np.array([2.0, 0.0, 0.01]), 45.0, 45.0, None)  # raw nn: (2, 0, 0); normalised nn: (2, 0.1, 0.01)
     assert cur.alps[6] == pytest.approx(5.0)
 
 
@@ -130,7 +130,9 @@ def test_alpgmm_bootstrap_fit_schedule_and_alp_proportional_sampling(ag):
         assert cur.gmm is None  # uniform bootstrap until fit_rate episodes
         c = rng.random(2)
         hot = c[0] > 0.7  # learning progress only where kappa is high: the returns there jump around
-        cur.record_episode(sp.low + c * (sp.high - sp.low), (100.0 * (i % 2) if hot else 5.0), None)
+        cur.record_episode(
+            sp.low + c * (sp.high - sp.low), (100.0 * (i % 2) if hot else 5.0), (100.0 * (i % 2) if hot else 5.0), None
+        )
     assert cur.gmm is not None and 2 <= len(cur.gmm["weights"]) <= 10
     kappa = cur.sample(400)[:, 0]
     assert np.all((kappa >= sp.low[0]) & (kappa <= sp.high[0]))
@@ -151,7 +153,8 @@ def test_gaussian_kl_and_log_prob_match_torch(sp):
 def step(sp, mu, std, c, v, alpha=0.0, eps=0.1, lb=0.02):
     target = (t64(np.full(len(mu), 0.5)), t64(np.full(len(mu), math.log(0.25))))
     mu, ls = t64(mu), t64(np.log(std))
-    new_mu, new_ls, kl, gain = sp.sprl_step(mu, ls, t64(c), t64(v), alpha, target, eps, lb)
+    logp_b = sp.box_log_prob(t64(c), mu, ls)  # drawn from the current distribution
+    new_mu, new_ls, kl, gain = sp.sprl_step(mu, ls, t64(c), t64(v), logp_b, alpha, target, eps, lb)
     return mu, ls, new_mu, new_ls, kl, gain
 
 
@@ -210,18 +213,18 @@ def test_sprl_update_schedule_and_negative_returns(sp):
     mu0 = cur.mu.copy()
     for i in range(5):
         psi = cur.sample(1)[0]
-        cur.record_episode(psi, -120.0, np.full(24, 0.1, dtype=np.float32))
+        cur.record_episode(psi, -120.0, -120.0, np.full(24, 0.1, dtype=np.float32))
     assert cur.update(critic, b_x, None, 1, 100)["updated"] == 0.0  # the update offset
     assert cur.update(critic, b_x, None, 2, 100)["updated"] == 0.0
     np.testing.assert_array_equal(cur.mu, mu0)
     log = cur.update(critic, b_x, None, 3, 100)
     assert log["updated"] == 1.0 and log["n_episodes"] == 5.0 and not cur.episodes
     assert critic.calls == [(torch.float32, torch.float32, (5, 3))]
-    cur.record_episode(cur.sample(1)[0], -120.0, np.zeros(24, dtype=np.float32))
+    cur.record_episode(cur.sample(1)[0], -120.0, -120.0, np.zeros(24, dtype=np.float32))
     assert cur.update(critic, b_x, None, 4, 100)["updated"] == 0.0 and len(cur.episodes) == 1  # too few: kept
     for it in range(5, 25):  # negative returns: alpha stays 0 after the offset, and nothing becomes NaN
         for psi in cur.sample(4):
-            cur.record_episode(psi, -100.0 - it, np.zeros(24, dtype=np.float32))
+            cur.record_episode(psi, -100.0 - it, -100.0 - it, np.zeros(24, dtype=np.float32))
         log = cur.update(critic, b_x, None, it, 100)
         assert log["alpha"] == 0.0 and all(math.isfinite(v) for v in log.values())
         assert np.all(np.isfinite(cur.mu)) and np.all(np.exp(cur.log_std) >= 0.02 - 1e-12)
@@ -231,14 +234,89 @@ def test_sprl_update_schedule_and_negative_returns(sp):
     assert np.all((samples >= sp_.low) & (samples <= sp_.high))
 
 
-def test_sprl_alpha_follows_zeta_times_the_mean_return(sp):
+def test_sprl_alpha_follows_zeta_times_the_mean_discounted_return(sp):
     cur = sp.Curriculum(sp.Args(env="walker", seed=0, update_offset=0, alpha_offset=0, min_episodes=1, zeta=0.5))
     kl_before = cur.kl_to_target()
-    for psi in cur.sample(4):
-        cur.record_episode(psi, 40.0, np.zeros(24, dtype=np.float32))
+    for psi, discounted in zip(cur.sample(4), [30.0, 40.0, 50.0, 40.0]):
+        cur.record_episode(psi, 400.0, discounted, np.zeros(24, dtype=np.float32))  # undiscounted 400: not used
     log = cur.update(FakeCritic(lambda psi: 50.0 + 0 * psi[:, 0]), torch.zeros(1, 24), None, 1, 10)
     assert log["alpha"] == pytest.approx(0.5 * 40.0 / kl_before)
     assert cur.kl_to_target() < kl_before  # constant value: only the target term acts
+
+
+def test_sprl_control_variate_a_constant_value_moves_nothing(sp):
+    """A critic that is negative everywhere (early training) must not push p out of [0, 1]^d: V_i - mean(V)."""
+    c = np.abs(np.random.default_rng(0).normal(0.0, 0.05, (40, 3)))
+    for v in (-50.0, 0.0, 1e3):
+        mu, ls, new_mu, new_ls, kl, gain = step(sp, [0.0] * 3, [0.05] * 3, c, np.full(40, v))
+        assert gain == 0.0 and kl == 0.0  # no improvement is possible: p stays
+        torch.testing.assert_close(new_mu, mu)
+    args = sp.Args(env="walker", seed=0, update_offset=0, alpha_offset=1000, min_episodes=4)
+    cur, critic = sp.Curriculum(args), FakeCritic(lambda psi: -50.0 + 0 * psi[:, 0], x_dim=0)
+    for it in range(1, 31):
+        for psi in cur.sample(8):
+            cur.record_episode(psi, -80.0, -50.0, np.zeros(24, dtype=np.float32))
+        mu_old, ls_old = cur.mu.copy(), cur.log_std.copy()
+        log = cur.update(critic, torch.zeros(1, 24), None, it, 100)
+        assert log["kl_step"] <= args.kl_eps and log["at_psi_min"] == 0.0
+        assert float(sp.gauss_kl(t64(mu_old), t64(ls_old), t64(cur.mu), t64(cur.log_std))) <= args.kl_eps + 1e-12
+        assert np.all((cur.mu >= 0) & (cur.mu <= 1))
+
+
+def test_sprl_growing_skill_moves_p_to_the_target(sp):
+    """Values and returns rising over the updates (the agent gets better): alpha > 0 pulls p to the target."""
+    args = sp.Args(env="walker", seed=1, update_offset=0, alpha_offset=2, min_episodes=4)
+    cur, kls = sp.Curriculum(args), []
+    for it in range(1, 41):
+        skill = 2.0 * it
+        critic = FakeCritic(lambda psi, s=skill: s - 5.0 * psi[:, 1], x_dim=0)  # harder at high rho
+        for psi in cur.sample(8):
+            cur.record_episode(psi, 10 * skill, skill, np.zeros(24, dtype=np.float32))
+        cur.update(critic, torch.zeros(1, 24), None, it, 100)
+        kls.append(cur.kl_to_target())
+        assert np.all((cur.mu >= 0) & (cur.mu <= 1))
+    assert kls[-1] < 0.2 * kls[0] and all(b <= a + 1e-9 for a, b in zip(kls[2:], kls[3:]))
+    assert np.all(cur.mu > 0.1)
+
+
+def test_sprl_ratio_uses_the_density_that_drew_each_episode(sp, monkeypatch):
+    args = sp.Args(env="walker", seed=0, update_offset=0, alpha_offset=10, min_episodes=1)
+    cur = sp.Curriculum(args)
+    early = cur.sample(2)  # drawn under p_0
+    behaviour = (cur.mu.copy(), cur.log_std.copy())
+    cur.mu, cur.log_std = np.full(3, 0.3), np.full(3, math.log(0.1))  # an update in between
+    late = cur.sample(2)
+    for psi in [*early, *late]:  # the env reports psi in float32
+        cur.record_episode(psi.astype(np.float32), 0.0, 0.0, np.zeros(24, dtype=np.float32))
+    seen = {}
+    real_step = sp.sprl_step
+    monkeypatch.setattr(sp, "sprl_step", lambda *a, **k: seen.setdefault("args", a) and real_step(*a, **k))
+    cur.update(FakeCritic(lambda psi: 10 * psi[:, 0]), torch.zeros(1, 24), None, 1, 10)
+    c = t64(cur.normalise(np.concatenate([early, late]).astype(np.float32).astype(np.float64)))
+    expected = torch.cat(
+        [
+            sp.box_log_prob(c[:2], t64(behaviour[0]), t64(behaviour[1])),
+            sp.box_log_prob(c[2:], t64([0.3] * 3), t64([math.log(0.1)] * 3)),
+        ]
+    )
+    torch.testing.assert_close(seen["args"][4], expected)
+    with pytest.raises(RuntimeError, match="did not draw"):
+        cur.record_episode(np.array([2.5, 0.1, 0.005]), 0.0, 0.0, np.zeros(24, dtype=np.float32))
+
+
+def test_box_log_prob_is_the_truncated_density(sp):
+    mu, ls = t64([0.0, 0.7]), t64([math.log(0.05), math.log(0.3)])
+    grid = torch.linspace(0, 1, 2001, dtype=torch.float64)
+    for j in range(2):  # each coordinate's density integrates to 1 over [0, 1]
+        c = torch.zeros(len(grid), 2, dtype=torch.float64) + t64([0.0, 0.7])
+        c[:, j] = grid
+        other = 1 - j
+        marg = sp.box_log_prob(c, mu, ls) - sp.box_log_prob(c[:1, :], mu, ls)[0]  # relative to the first point
+        dens = marg.exp() * sp.box_log_prob(c[:1], mu, ls).exp()
+        mass_other = torch.distributions.Normal(mu[other], ls[other].exp())
+        p_other = (mass_other.cdf(t64(1.0)) - mass_other.cdf(t64(0.0))).item()
+        q_other = math.exp(float(torch.distributions.Normal(mu[other], ls[other].exp()).log_prob(c[0, other]))) / p_other
+        assert float(torch.trapezoid(dens, grid)) / q_other == pytest.approx(1.0, rel=1e-3)
 
 
 def test_sprl_update_with_the_real_agents(sp):
@@ -248,7 +326,7 @@ def test_sprl_update_with_the_real_agents(sp):
         args = sp.Args(env=name, seed=0, update_offset=0, min_episodes=2)
         agent, cur = sp.make_agent(args, env.observation_space, env.action_space), sp.Curriculum(args)
         for psi in cur.sample(3):
-            cur.record_episode(psi, 1.0, x0)
+            cur.record_episode(psi, 1.0, 1.0, x0)
         b_x = torch.zeros((1,) + x0.shape, dtype=torch.uint8 if name == "carracing" else torch.float32)
         log = cur.update(agent, b_x, None, 1, 10)
         assert log["n_episodes"] == 3.0 and all(math.isfinite(v) for v in log.values())
@@ -277,14 +355,14 @@ def test_sprl_state_round_trip(sp):
     a, critic = make(3), FakeCritic(lambda psi: 10 * psi[:, 0])
     for it in range(1, 4):
         for psi in a.sample(3):
-            a.record_episode(psi, 20.0, np.ones(24, dtype=np.float32))
+            a.record_episode(psi, 20.0, 20.0, np.ones(24, dtype=np.float32))
         a.update(critic, torch.zeros(1, 24), None, it, 10)
-    a.record_episode(a.sample(1)[0], 5.0, np.ones(24, dtype=np.float32))  # a pending episode is part of the state
+    a.record_episode(a.sample(1)[0], 5.0, 5.0, np.ones(24, dtype=np.float32))  # a pending episode is part of the state
     b = make(99)
     b.load_state_dict(torch_round_trip(a.state_dict()))
     np.testing.assert_array_equal(b.sample(5), a.sample(5))
     for cur in (a, b):
-        cur.record_episode(cur.sample(1)[0], 30.0, np.ones(24, dtype=np.float32))
+        cur.record_episode(cur.sample(1)[0], 30.0, 30.0, np.ones(24, dtype=np.float32))
         cur.update(critic, torch.zeros(1, 24), None, 4, 10)
     np.testing.assert_array_equal(b.mu, a.mu)
     np.testing.assert_array_equal(b.sample(5), a.sample(5))
@@ -295,14 +373,14 @@ def test_alpgmm_state_round_trip(ag):
     make = lambda seed: ag.Curriculum(ag.Args(env="carracing", seed=seed, fit_rate=15))  # noqa: E731
     a, rng = make(3), np.random.default_rng(0)
     for _ in range(20):  # one fit, and 5 episodes of the next window
-        a.record_episode(a.sample(1)[0], float(rng.normal(100, 30)), None)
+        a.record_episode(a.sample(1)[0], float(rng.normal(100, 30)), float(rng.normal(100, 30)), None)
     b = make(99)
     b.load_state_dict(torch_round_trip(a.state_dict()))
     np.testing.assert_array_equal(b.sample(8), a.sample(8))
     for _ in range(10):  # the next fit (at 30 episodes) is the same in both
         r = float(rng.normal(100, 30))
         for cur in (a, b):
-            cur.record_episode(cur.sample(1)[0], r, None)
+            cur.record_episode(cur.sample(1)[0], r, r, None)
     np.testing.assert_array_equal(b.gmm["means"], a.gmm["means"])
     np.testing.assert_array_equal(b.sample(8), a.sample(8))
     assert b.summary() == a.summary()
