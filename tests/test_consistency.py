@@ -1,8 +1,16 @@
-"""Every training script shares its PPO code verbatim and imports nothing from the project but `envs`."""
+"""Every training script shares its PPO code verbatim and imports nothing from the project but `envs`.
+
+Verbatim: the marked shared blocks, and outside them the agents (each baseline's MLPAgent / CNNAgent is the walker's /
+CarRacing's Agent, one make_agent in all baselines) and the Args fields of PPO and bookkeeping (same default, same
+docstring); the env-dependent defaults of the baselines (ENV_DEFAULTS) are the Reparam scripts' Args defaults. The
+scripts are read with `ast`, not imported (an import takes seconds).
+"""
 
 import ast
+import difflib
 import re
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 
@@ -13,9 +21,97 @@ BLOCK = re.compile(r"^# === shared block (\d+):.*?^# === end of shared block \1 
 PROJECT_PACKAGES = {p.name for p in ROOT.iterdir() if p.is_dir() and not p.name.startswith(".")}
 PROJECT_PACKAGES |= {p.stem for p in ROOT.glob("*.py")}
 
+BASELINES = sorted((ROOT / "baselines").glob("*.py"))
+REPARAM = {"walker": REFERENCE, "carracing": ROOT / "reparam_ppo_carracing.py"}  # env -> its Reparam script
+AGENTS = {"MLPAgent": "walker", "CNNAgent": "carracing"}  # a baseline's agent class -> the env whose Agent it copies
+# Args fields with the same annotation, default and docstring in every script
+SHARED_FIELDS = (
+    *("exp_name", "seed", "torch_deterministic", "cuda", "capture_video", "runs_dir", "run_name", "resume"),
+    *("total_timesteps", "num_envs", "num_steps", "anneal_lr", "gamma", "gae_lambda", "num_minibatches"),
+    *("update_epochs", "norm_adv", "clip_coef", "clip_vloss", "ent_coef", "vf_coef", "max_grad_norm", "target_kl"),
+    *("eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq", "batch_size", "num_iterations"),
+)
+SAME_DEFAULT_FIELDS = ("max_episode_steps",)  # same annotation and default; the docstring names the env's time limit
+# Args fields whose default depends on the env: a Reparam script's default, a baseline's ENV_DEFAULTS[env] (and None
+# in its Args); curriculum_lr_ratio only where a baseline's ENV_DEFAULTS has one (frontier, reverse)
+ENV_FIELDS = ("env_id", "learning_rate", "async_envs", "torch_threads")
+OPTIONAL_ENV_FIELDS = ("curriculum_lr_ratio",)
+DELIBERATE = {("vanilla.py", "carracing", "learning_rate"): 6e-4}  # pinned, not the Reparam default (README: vanilla.py)
+
+
+class Field(NamedTuple):
+    annotation: str
+    default: str  # repr of the literal value (so that 1 != 1.0 != True), or the source text of an expression
+    doc: str | None  # the string statement right after the field, as tyro reads it
+
 
 def blocks(path: Path) -> list[str]:
     return [m.group(0) for m in BLOCK.finditer(path.read_text())]
+
+
+def parse(path: Path) -> tuple[str, ast.Module]:
+    source = path.read_text()
+    return source, ast.parse(source, filename=str(path))
+
+
+def top_level(tree: ast.Module, kind, name: str):
+    """The module-level class or function `name` (the last one, as Python binds it), or None."""
+    found = [node for node in tree.body if isinstance(node, kind) and node.name == name]
+    return found[-1] if found else None
+
+
+def source_of(path: Path, kind, name: str) -> str:
+    source, tree = parse(path)
+    node = top_level(tree, kind, name)
+    assert node is not None, f"{path.name} has no module-level {'class' if kind is ast.ClassDef else 'def'} {name}"
+    return ast.get_source_segment(source, node)
+
+
+def literal_text(node: ast.expr) -> str:
+    try:
+        return repr(ast.literal_eval(node))
+    except (ValueError, TypeError, SyntaxError):
+        return ast.unparse(node)  # e.g. exp_name's os.path.basename(__file__)[: -len(".py")]
+
+
+def args_fields(path: Path) -> dict[str, Field]:
+    _, tree = parse(path)
+    args = top_level(tree, ast.ClassDef, "Args")
+    assert args is not None, f"{path.name} has no class Args"
+    fields, body = {}, args.body
+    for i, node in enumerate(body):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            after = body[i + 1] if i + 1 < len(body) else None
+            is_doc = (
+                isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)
+            )
+            default = "<no default>" if node.value is None else literal_text(node.value)
+            fields[node.target.id] = Field(ast.unparse(node.annotation), default, after.value.value if is_doc else None)
+    return fields
+
+
+def env_defaults(path: Path) -> dict[str, dict[str, ast.expr]]:
+    """A baseline's module-level ENV_DEFAULTS = {env: {field: value}} as expression nodes (some entries are calls)."""
+    _, tree = parse(path)
+    found = [
+        node.value
+        for node in tree.body
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "ENV_DEFAULTS" for t in node.targets)
+    ]
+    assert len(found) == 1 and isinstance(found[0], ast.Dict), f"{path.name} needs one module-level ENV_DEFAULTS = {{...}}"
+    out = {}
+    for env, entries in zip(found[0].keys, found[0].values):
+        assert isinstance(env, ast.Constant) and isinstance(entries, ast.Dict), (
+            f"{path.name}: ENV_DEFAULTS must be a dict of dicts"
+        )
+        assert all(isinstance(k, ast.Constant) for k in entries.keys), f"{path.name}: ENV_DEFAULTS[{env.value!r}] keys"
+        out[env.value] = {k.value: v for k, v in zip(entries.keys, entries.values)}
+    return out
+
+
+def diff(a: str, b: str, name_a: str, name_b: str, limit: int = 40) -> str:
+    lines = list(difflib.unified_diff(a.splitlines(), b.splitlines(), name_a, name_b, lineterm="", n=1))
+    return "\n".join(lines[:limit] + ([f"... ({len(lines) - limit} more diff lines)"] if len(lines) > limit else []))
 
 
 def test_reference_has_the_shared_blocks():
@@ -42,6 +138,94 @@ def test_scripts_import_only_envs_from_the_project(script):
         elif isinstance(node, ast.ImportFrom) and node.module:
             imported.add(node.module.split(".")[0])
     assert imported & PROJECT_PACKAGES <= {"envs"}, f"{script.name} imports {imported & PROJECT_PACKAGES}"
+
+
+# -- outside the marked blocks: the agents -------------------------------------------------------------------
+@pytest.mark.parametrize("cls", AGENTS)
+@pytest.mark.parametrize("script", BASELINES, ids=lambda p: p.name)
+def test_baseline_agents_are_the_reparam_agents(script, cls):
+    reference = REPARAM[AGENTS[cls]]
+    expected = source_of(reference, ast.ClassDef, "Agent")
+    first, _, rest = source_of(script, ast.ClassDef, cls).partition("\n")
+    renamed = re.sub(rf"^class {cls}\b", "class Agent", first) + "\n" + rest  # only the name of the class line
+    if renamed != expected:
+        pytest.fail(
+            f"class {cls} of baselines/{script.name} differs from class Agent of {reference.name} "
+            f"(apart from the name they must be identical):\n{diff(expected, renamed, reference.name, script.name)}"
+        )
+
+
+def test_make_agent_is_the_same_in_every_baseline():
+    texts = {script.name: source_of(script, ast.FunctionDef, "make_agent") for script in BASELINES}
+    groups: dict[str, list[str]] = {}
+    for name, text in texts.items():
+        groups.setdefault(text, []).append(name)
+    if len(groups) > 1:
+        common = max(groups, key=lambda t: len(groups[t]))
+        odd = "\n".join(
+            f"{', '.join(names)}:\n{diff(common, text, groups[common][0], names[0])}"
+            for text, names in groups.items()
+            if text != common
+        )
+        pytest.fail(f"make_agent differs between the baselines (most have the one of {', '.join(groups[common])}):\n{odd}")
+    (text,) = groups
+    assert "CNNAgent" in text and "MLPAgent" in text, f"the baselines' make_agent builds no MLPAgent or no CNNAgent:\n{text}"
+
+
+# -- outside the marked blocks: the Args defaults ------------------------------------------------------------
+def test_reference_has_the_shared_fields():
+    fields = args_fields(REFERENCE)
+    missing = [f for f in (*SHARED_FIELDS, *SAME_DEFAULT_FIELDS, *ENV_FIELDS) if f not in fields]
+    assert not missing, f"Args of {REFERENCE.name} has no {missing}: remove them from this test's field lists"
+    undocumented = [f for f in SHARED_FIELDS if not fields[f].doc]
+    assert not undocumented, f"Args fields of {REFERENCE.name} without a docstring: {undocumented}"
+    unknown = [key for key in DELIBERATE if key[0] not in {s.name for s in BASELINES}]
+    assert not unknown, f"DELIBERATE pins defaults of scripts that do not exist: {unknown}"
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)
+def test_shared_args_fields_are_identical(script):
+    reference, other = args_fields(REFERENCE), args_fields(script)
+    problems = []
+    for name in (*SHARED_FIELDS, *SAME_DEFAULT_FIELDS):
+        if name not in other:
+            problems.append(f"{name}: missing")
+            continue
+        a, b = reference[name], other[name]
+        if (a.annotation, a.default) != (b.annotation, b.default):
+            problems.append(f"{name}: {b.annotation} = {b.default}, but {a.annotation} = {a.default} in {REFERENCE.name}")
+        if name in SHARED_FIELDS and a.doc != b.doc:
+            problems.append(f"{name}: docstring {b.doc!r}, but {a.doc!r} in {REFERENCE.name}")
+    if problems:
+        pytest.fail(f"Args of {script.name} differs from {REFERENCE.name}'s:\n  " + "\n  ".join(problems))
+
+
+@pytest.mark.parametrize("script", BASELINES, ids=lambda p: p.name)
+def test_env_defaults_are_the_reparam_scripts_defaults(script):
+    defaults, fields, problems = env_defaults(script), args_fields(script), []
+    assert set(defaults) == set(REPARAM), f"ENV_DEFAULTS of {script.name} has envs {sorted(defaults)}, not {sorted(REPARAM)}"
+    for name in sorted({k for entries in defaults.values() for k in entries}):
+        if name not in fields:
+            problems.append(f"ENV_DEFAULTS sets {name}, which is no Args field")
+        elif fields[name].default != "None" or not fields[name].annotation.startswith("Optional["):
+            problems.append(f"Args.{name} is {fields[name].annotation} = {fields[name].default}: must be Optional[...] = None")
+    for env, reparam in REPARAM.items():
+        reparam_fields = args_fields(reparam)
+        entries = defaults[env]
+        for name in (*ENV_FIELDS, *(f for f in OPTIONAL_ENV_FIELDS if f in entries)):
+            if name not in entries or name not in reparam_fields:
+                problems.append(
+                    f"ENV_DEFAULTS[{env!r}] has no {name!r}" if name not in entries else f"{reparam.name} has no {name}"
+                )
+                continue
+            value = literal_text(entries[name])
+            pinned = DELIBERATE.get((script.name, env, name))
+            expected = repr(pinned) if pinned is not None else reparam_fields[name].default
+            source = "pinned in this test" if pinned is not None else f"{reparam.name}'s Args default"
+            if value != expected:
+                problems.append(f"ENV_DEFAULTS[{env!r}][{name!r}] = {value}, but {expected} ({source})")
+    if problems:
+        pytest.fail(f"baselines/{script.name}:\n  " + "\n  ".join(problems))
 
 
 if __name__ == "__main__":  # `python tests/test_consistency.py --sync`: copy the reference's blocks into every script

@@ -8,8 +8,11 @@ from helpers import ROOT, check_run, kill_after_first_checkpoint, load_script, r
 import envs
 
 SCRIPT = ROOT / "reparam_ppo_carracing.py"
-SMOKE = ["--total-timesteps", "2000", "--eval-freq", "1000", "--eval-episodes", "2", "--test-episodes", "2"]
-SMOKE += ["--max-episode-steps", "150", "--eval-envs", "2"]
+# the baselines' smoke settings (tests/test_baselines.py): 2 updates of 1000 steps, 100-step episodes, 1 E_eval episode
+SMOKE = ["--total-timesteps", "2000", "--eval-freq", "1000", "--eval-episodes", "1", "--test-episodes", "2"]
+SMOKE += ["--max-episode-steps", "100", "--eval-envs", "2"]
+# and their FAST_CNN (the Nature-CNN update dominates a smoke run; 2 torch threads are many times slower on a busy core)
+FAST_CNN = ["--update-epochs", "1", "--num-minibatches", "2", "--no-async-envs", "--torch-threads", "1"]
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +53,7 @@ def test_curriculum_defaults_are_the_papers(rc):
     args = rc.Args()
     assert args.learning_rate == 5e-4 and args.curriculum_lr == 2e-4 and args.curriculum_lr_ratio == (1.0, 8.0)
     assert args.n_critic_samples == 200 and args.num_envs * args.num_steps == 1000
+    assert args.async_envs is True and args.torch_threads == 2  # the smoke runs use 1 thread, sync envs but in Reparam-M
     cur = rc.Curriculum(args)
     np.testing.assert_array_equal(cur.psi_t, [0.32, 0.051])
     np.testing.assert_allclose(cur.lr, [2e-4, 16e-4])
@@ -58,24 +62,37 @@ def test_curriculum_defaults_are_the_papers(rc):
 @pytest.mark.parametrize(
     "extra, method",
     [
-        (["--beta", "0.0", "--update-epochs", "3"], "reparam"),
-        (["--beta", "1.0"], "reparam-m"),  # the user's command, with the full PPO update
-        (["--bidirectional", "--update-epochs", "3"], "reparam-a"),
+        (["--beta", "0.0", *FAST_CNN], "reparam"),
+        # the user's command on the default AsyncVectorEnv (the only CarRacing training run of the suite with it)
+        (["--beta", "1.0", "--update-epochs", "1", "--num-minibatches", "2", "--torch-threads", "1"], "reparam-m"),
+        (["--bidirectional", *FAST_CNN], "reparam-a"),
     ],
 )
 def test_smoke(tmp_path, extra, method):
     run_script(SCRIPT, [*SMOKE, *extra], tmp_path, "run")
     results = check_run(tmp_path / "run", "carracing", method, [1000, 2000], 2)
     assert {"collisions", "collision_ratio", "tiles_visited", "grass_ratio"} <= set(results["test"])
-    assert results["args"]["async_envs"] is True
+    args = results["args"]
+    assert args["async_envs"] is ("--no-async-envs" not in extra)
+    assert (args["beta"], args["bidirectional"]) == (1.0 if method == "reparam-m" else 0.0, method == "reparam-a")
+    # each update moved psi_t[j] up where g_j < 0 and (Reparam-A only) down where g_j > 0, else not at all
+    sp = envs.param_space("carracing")
+    assert [s for s, _ in results["curriculum_curve"]] == [1000, 2000]  # one entry per update
+    prev = sp.init_bound
+    for step, summary in results["curriculum_curve"]:
+        bound, g = (np.array([summary[f"{k}_{n}"] for n in sp.names]) for k in ("upper", "grad"))
+        assert np.all(np.isfinite(g)) and np.all(g != 0), summary
+        moved = np.sign(-g) if method == "reparam-a" else np.where(g < 0, 1.0, 0.0)
+        where = f"sign of the step of {sp.names} at {step}: {prev} -> {summary}"
+        np.testing.assert_array_equal(np.sign(bound - prev), moved, err_msg=where)
+        prev = bound
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path):
-    args = [*SMOKE, "--total-timesteps", "3000", "--checkpoint-freq", "1", "--no-async-envs", "--torch-threads", "1"]
-    args += ["--update-epochs", "2"]
+    args = [*SMOKE, "--checkpoint-freq", "1", *FAST_CNN]  # killed after its first update, resumed to 2000 steps
     run_script(SCRIPT, args, tmp_path, "whole")
     last = kill_after_first_checkpoint(SCRIPT, args, tmp_path, "killed")
-    run_script(SCRIPT, ["--resume", str(last), "--total-timesteps", "3000"], tmp_path, "ignored")
+    run_script(SCRIPT, ["--resume", str(last)], tmp_path, "ignored")
     whole = envs.read_results(tmp_path / "whole" / "results.json")
     resumed = envs.read_results(tmp_path / "killed" / "results.json")
     assert resumed["curriculum_curve"] == whole["curriculum_curve"]
