@@ -14,6 +14,10 @@ Every run has its own deterministic directory ``<runs-dir>/<env>__<method>__<see
   --total-timesteps N`` (the script then uses the arguments saved in its checkpoint);
 * any other run starts from scratch.
 
+With ``--results DIR`` (the committed results, e.g. ``results/walker``) a run whose ``DIR/<run>/results.json``
+exists is skipped as well, and every run that finishes has its ``results.json`` copied there: on a fresh clone
+the sweep redoes nothing that is committed, and what it finishes is ready to commit.
+
 A failing run (non-zero exit, a missing script, or no ``results.json`` at the end) is reported with the tail
 of its log and does not stop the others. At the end a summary table (run, status, wall time) is printed;
 the exit status is 1 if any run failed, 2 for bad arguments, 130 when interrupted (Ctrl-C; killed runs
@@ -26,6 +30,7 @@ import argparse
 import json
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -132,7 +137,23 @@ def script_command(method: str, env: str) -> tuple[Path, list[str]]:
     return Path(script.format(env=env)), shlex.split(flags.format(env=env))
 
 
-def plan(envs: list[str], methods: list[str], seeds: list[int], runs_dir: Path, total: int, extra: list[str]) -> list[Run]:
+def finished_results(run_dir: Path, results_dir: Path | None) -> Path | None:
+    """The results.json of a finished run: in its run directory, else among the committed results."""
+    for path in (run_dir / "results.json", None if results_dir is None else results_dir / run_dir.name / "results.json"):
+        if path is not None and path.exists():
+            return path
+    return None
+
+
+def plan(
+    envs: list[str],
+    methods: list[str],
+    seeds: list[int],
+    runs_dir: Path,
+    total: int,
+    extra: list[str],
+    results_dir: Path | None = None,
+) -> list[Run]:
     runs = []
     for env in envs:
         for seed in seeds:
@@ -140,7 +161,7 @@ def plan(envs: list[str], methods: list[str], seeds: list[int], runs_dir: Path, 
                 script, flags = script_command(method, env)
                 run_dir = runs_dir / f"{env}__{method}__{seed}"
                 base = [sys.executable, str(script)]
-                if (run_dir / "results.json").exists():
+                if finished_results(run_dir, results_dir) is not None:
                     action, cmd = "skip", []
                 elif (run_dir / "last.pt").exists():
                     # The script continues with the arguments saved in the checkpoint; only the step count is taken.
@@ -167,7 +188,8 @@ def log_tail(path: Path, n: int = TAIL_LINES) -> list[str]:
 class Sweep:
     """Launches runs from a thread pool; every thread waits on its own subprocess."""
 
-    def __init__(self):
+    def __init__(self, results_dir: Path | None = None):
+        self.results_dir = results_dir
         self.lock = threading.Lock()
         self.procs: set[subprocess.Popen] = set()
         self.stopping = threading.Event()
@@ -206,6 +228,8 @@ class Sweep:
         run.wall_s = time.monotonic() - start
         if rc == 0 and (run.run_dir / "results.json").exists():
             run.status = "resumed" if run.action == "resume" else "done"
+            if self.results_dir is not None:
+                copy_atomic(run.run_dir / "results.json", self.results_dir / run.name / "results.json")
         elif self.stopping.is_set():
             run.status, run.note = "interrupted", f"exit code {rc}; continues from its last.pt next time"
         elif rc != 0:
@@ -232,6 +256,13 @@ class Sweep:
                 p.wait()
 
 
+def copy_atomic(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.parent / f".{dst.name}.{os.getpid()}.tmp"
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
 def format_wall(seconds: float) -> str:
     if seconds <= 0:
         return "-"
@@ -251,9 +282,9 @@ def print_summary(runs: list[Run]) -> None:
     print("total: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
 
 
-def skip_note(run: Run, total: int) -> str:
+def skip_note(run: Run, total: int, results_dir: Path | None) -> str:
     try:
-        done = json.loads((run.run_dir / "results.json").read_text())["args"]["total_timesteps"]
+        done = json.loads(finished_results(run.run_dir, results_dir).read_text())["args"]["total_timesteps"]
     except (OSError, ValueError, KeyError, TypeError):
         return ""
     return "" if done == total else f"results.json has --total-timesteps {done}, not {total}"
@@ -276,6 +307,11 @@ def parse_args(argv: list[str]):
         "--workers", type=int, default=max(1, (os.cpu_count() or 1) // 2), help="parallel runs (default: one per 2 cores)"
     )
     parser.add_argument("--runs-dir", default="runs/sweep", help="directory of the run directories (default: runs/sweep)")
+    parser.add_argument(
+        "--results",
+        default=None,
+        help="committed results (e.g. results/walker): skip the runs there, copy finished ones there",
+    )
     parser.add_argument("--dry-run", action="store_true", help="print the commands and exit")
     args = parser.parse_args(argv)
     try:
@@ -295,11 +331,12 @@ def parse_args(argv: list[str]):
 def main(argv: list[str] | None = None) -> int:
     args, envs, methods, seeds, extra = parse_args(sys.argv[1:] if argv is None else argv)
     runs_dir = Path(args.runs_dir).resolve()
-    runs = plan(envs, methods, seeds, runs_dir, args.total_timesteps, extra)
+    results_dir = None if args.results is None else Path(args.results).resolve()
+    runs = plan(envs, methods, seeds, runs_dir, args.total_timesteps, extra, results_dir)
     todo = [r for r in runs if r.action != "skip"]
     for r in runs:
         if r.action == "skip":
-            r.status, r.note = "skipped", skip_note(r, args.total_timesteps) or "results.json exists"
+            r.status, r.note = "skipped", skip_note(r, args.total_timesteps, results_dir) or "results.json exists"
     print(f"sweep: {len(runs)} runs ({len(todo)} to run, {len(runs) - len(todo)} done) in {runs_dir}, {args.workers} workers")
     if args.dry_run:
         print(f"# commands (run from {ROOT}):")
@@ -311,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(shlex.join(r.cmd) + missing)
         return 0
 
-    sweep = Sweep()
+    sweep = Sweep(results_dir)
     pool = ThreadPoolExecutor(max_workers=args.workers)
     finished = 0
     try:

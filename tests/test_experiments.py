@@ -206,6 +206,18 @@ def test_sweep_runs_skips_and_resumes(tmp_path, capsys, sweep_env):
     assert (tmp_path / "walker__reparam-m__2" / "results.json").exists()
 
 
+def test_sweep_with_committed_results_redoes_nothing_on_a_fresh_machine(tmp_path, capsys, sweep_env):
+    committed = tmp_path / "results" / "walker"
+    grid = ["--env", "walker", "--methods", "reparam", "--seeds", "1", "--results", str(committed)]
+    assert sweep.main([*grid, "--runs-dir", str(tmp_path / "runs"), *TINY]) == 0
+    copied = committed / "walker__reparam__1" / "results.json"
+    assert copied.read_bytes() == (tmp_path / "runs" / "walker__reparam__1" / "results.json").read_bytes()
+    assert sorted(p.name for p in copied.parent.iterdir()) == ["results.json"]  # no temp file, no checkpoint
+    capsys.readouterr()
+    assert sweep.main([*grid, "--runs-dir", str(tmp_path / "fresh"), *TINY]) == 0  # a new clone: no run directories
+    assert "total: 1 skipped" in capsys.readouterr().out and not (tmp_path / "fresh").exists()
+
+
 def test_sweep_failure_does_not_stop_the_rest(tmp_path, capsys, monkeypatch, sweep_env):
     failing = tmp_path / "fail.py"
     failing.write_text("import sys\nprint('boom: bad things')\nsys.exit(1)\n")
