@@ -1,13 +1,11 @@
 # Frontier curriculum (Reparam on the window (psi_t - Delta, psi_t)) + PPO on --env carracing|walker. See README "Baselines".
-import atexit
-import math
 import multiprocessing
 import os
 import random
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass
 from typing import Literal, Optional
 
 import gymnasium as gym
@@ -17,18 +15,11 @@ import torch.nn as nn
 import torch.optim as optim
 import tyro
 from torch.distributions.normal import Normal
-from torch.utils.tensorboard import SummaryWriter
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # `python baselines/x.py`: envs/ is one up
 import envs  # noqa: E402
 
-
-def env_name(args):
-    """The benchmark this script trains on (the baselines take it from --env)."""
-    return args.env
-
-
-# the defaults that depend on --env (SPEC §4-5, paper tables 3-4): each fills the Args field of that name left at None
+# the defaults that depend on --env (paper tables 3-4): each fills the Args field of that name left at None
 ENV_DEFAULTS = {
     "carracing": {
         "env_id": "CarRacingObstacles-v0",
@@ -53,13 +44,6 @@ ENV_DEFAULTS = {
 }
 
 
-def fill_defaults(args):
-    """The defaults that depend on the env: every env-dependent field left at None takes its --env value."""
-    if args.env not in ENV_DEFAULTS:  # tyro rejects it on the command line; this is for Args built in Python
-        raise UsageError(f"--env must be one of {sorted(ENV_DEFAULTS)}, got {args.env!r}")
-    return replace(args, **{k: v for k, v in ENV_DEFAULTS[args.env].items() if getattr(args, k) is None})
-
-
 @dataclass
 class Args:
     env: Literal["carracing", "walker"]
@@ -74,8 +58,7 @@ class Args:
     cuda: bool = False
     """if toggled, cuda will be used when available"""
     torch_threads: Optional[int] = None
-    """torch CPU threads (default: carracing 2, measured: the Nature-CNN update takes 3.8 s with 2 threads, 8.5 s with 1;
-    walker 1, measured: the 64-64 MLP update is no faster with 2, and 19x slower when a core is busy)"""
+    """torch CPU threads (default: carracing 2, walker 1; docs/performance.md)"""
     capture_video: bool = False
     """if toggled, the first E_eval episode of every evaluation is saved as a GIF under `runs/{run_name}/videos`"""
     runs_dir: str = "runs"
@@ -97,9 +80,7 @@ class Args:
     num_steps: int = 250
     """the number of steps to run in each environment per policy rollout (4 x 250 = the paper's 1000 per update)"""
     async_envs: Optional[bool] = None
-    """True: the envs run in subprocesses (AsyncVectorEnv); False: SyncVectorEnv (default: carracing True, a CarRacing
-    step (~0.6 ms of rendering) is worth spreading over the cores; walker False, a walker step (~0.15 ms) is cheaper
-    than the inter-process round trip, so SyncVectorEnv is faster there (README: Performance))"""
+    """True: the envs run in subprocesses (AsyncVectorEnv), False: in this process (default: carracing True, walker False)"""
     max_episode_steps: Optional[int] = None
     """override the env's time limit (carracing 1000, walker 1600); for smoke tests only"""
     anneal_lr: bool = False
@@ -164,42 +145,15 @@ class Args:
     num_iterations: int = 0
     """the number of iterations (computed in runtime)"""
 
+    def __post_init__(self):  # the defaults that depend on --env: every field left at None takes its env's value
+        if self.env not in ENV_DEFAULTS:  # tyro rejects it on the command line; this is for Args built in Python
+            raise envs.UsageError(f"--env must be one of {sorted(ENV_DEFAULTS)}, got {self.env!r}")
+        for k, v in ENV_DEFAULTS[self.env].items():
+            if getattr(self, k) is None:
+                setattr(self, k, v)
+
 
 # === shared block 1: identical in every training script (tests/test_consistency.py) ===
-class UsageError(Exception):
-    """Bad arguments or an unreadable checkpoint: reported as one line, exit code 2."""
-
-
-def check_args(args):
-    """Reject impossible settings with one clear line instead of a traceback deep in the loop."""
-    name, batch_size = env_name(args), args.num_envs * args.num_steps
-    n_eval, n_test = len(envs.eval_set(name)), len(envs.test_set(name))
-    positive = ["num_envs", "num_steps", "num_minibatches", "update_epochs", "learning_rate", "clip_coef", "max_grad_norm"]
-    positive += ["eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq"]
-    checks = [(f"--{n} must be > 0", getattr(args, n) > 0, getattr(args, n)) for n in [*positive, "torch_threads"]]
-    checks += [(f"--{n} must be in (0, 1]", 0 < getattr(args, n) <= 1, getattr(args, n)) for n in ["gamma", "gae_lambda"]]
-    checks += [(f"--{n} must be >= 0", getattr(args, n) >= 0, getattr(args, n)) for n in ["ent_coef", "vf_coef"]]
-    limit, total = args.max_episode_steps, args.total_timesteps
-    checks += [
-        ("--total-timesteps must be > 0", total is None or total > 0, total),  # None: 1M, or a resumed run's own
-        (  # advantage normalisation takes a std over the minibatch: one sample would give NaN
-            f"--num-minibatches must be <= {batch_size // 2} (batch size {batch_size}: minibatches of >= 2 samples)",
-            2 * args.num_minibatches <= batch_size,
-            args.num_minibatches,
-        ),
-        ("--max-episode-steps must be > 0", limit is None or limit > 0, limit),
-        (f"--eval-episodes must be <= {n_eval}", args.eval_episodes <= n_eval, args.eval_episodes),
-        (f"--test-episodes must be <= {n_test}", args.test_episodes <= n_test, args.test_episodes),
-    ]
-    try:  # the curriculum's checks; a parameter space's own message names the parameter and its range
-        checks += curriculum_checks(args, batch_size)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    for message, ok, value in checks:
-        if not ok:
-            raise UsageError(f"{message.replace('_', '-')}, got {value}")
-
-
 def make_env(env_id, max_episode_steps, gamma):
     def thunk():
         if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is the trainer's to handle
@@ -215,23 +169,6 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
     torch.nn.init.orthogonal_(layer.weight, std)
     torch.nn.init.constant_(layer.bias, bias_const)
     return layer
-
-
-def compute_gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
-    """GAE(lambda) advantages and returns of a (num_steps, num_envs) rollout. dones[t] = 1 where obs t began a new
-    episode, so nothing flows back across an episode's end; a truncation's bootstrap is already in its reward."""
-    advantages = torch.zeros_like(rewards)
-    lastgaelam = 0
-    for t in reversed(range(len(rewards))):
-        if t == len(rewards) - 1:
-            nextnonterminal = 1.0 - next_done
-            nextvalues = next_value
-        else:
-            nextnonterminal = 1.0 - dones[t + 1]
-            nextvalues = values[t + 1]
-        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
-        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
-    return advantages, advantages + values
 
 
 # === end of shared block 1 ===
@@ -328,14 +265,14 @@ def make_agent(args, obs_space, action_space):
     return (CNNAgent if args.env == "carracing" else MLPAgent)(obs_space, action_space)
 
 
-# === the curriculum: Frontier (paper baseline "Frontier Curriculum", SPEC §5 Frontier) ===
+# === the curriculum: Frontier (paper baseline "Frontier Curriculum") ===
 def method_name(args):
     return "frontier"
 
 
 def curriculum_checks(args, batch_size):
     """(message, ok, value) for the curriculum's arguments; `check_args` reports the first failure."""
-    space, ratio, delta = envs.param_space(env_name(args)), args.curriculum_lr_ratio, args.delta
+    space, ratio, delta = envs.param_space(args.env), args.curriculum_lr_ratio, args.delta
     space.validate_in_range(args.init_bound, what="--init-bound")
     width = space.high - space.low
     return [
@@ -388,7 +325,7 @@ class Curriculum:
     window psi ~ U(psi_t - Delta, psi_t)."""
 
     def __init__(self, args):
-        space = envs.param_space(env_name(args))
+        space = envs.param_space(args.env)
         self.names, self.psi_min, self.psi_max = space.names, space.low.copy(), space.high.copy()
         self.psi_t = np.array(args.init_bound, dtype=np.float64)
         self.psi_prev = self.psi_t.copy()  # the bound before the previous update: delta = 0 at the first update
@@ -442,113 +379,45 @@ class Curriculum:
 
 
 # === shared block 2: identical in every training script (tests/test_consistency.py) ===
-def stop_on_ctrl_c():
-    """First Ctrl-C: finish the current update, write last.pt, stop. A second one stops at once."""
-    requested = []
-
-    def handler(signum, frame):
-        if requested:
-            raise KeyboardInterrupt
-        requested.append(signum)
-        print("\nCtrl-C: finishing this update to write last.pt (press again to stop at once)", file=sys.stderr, flush=True)
-
-    signal.signal(signal.SIGINT, handler)
-    return requested
-
-
-def save_atomic(obj, path):
-    """torch.save to a temp file in the same directory, then rename: a crash never leaves a half-written file."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+def compute_gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
+    """GAE(lambda) advantages and returns of a (num_steps, num_envs) rollout. dones[t] = 1 where obs t began a new
+    episode, so nothing flows back across an episode's end; a truncation's bootstrap is already in its reward."""
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    for t in reversed(range(len(rewards))):
+        if t == len(rewards) - 1:
+            nextnonterminal = 1.0 - next_done
+            nextvalues = next_value
+        else:
+            nextnonterminal = 1.0 - dones[t + 1]
+            nextvalues = values[t + 1]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
 
 
-def load_checkpoint(path):
-    try:
-        return torch.load(path, map_location="cpu", weights_only=False)  # our own file: it holds RNG states and args
-    except Exception as e:  # a truncated or foreign file: say which and why, not a pickle traceback
-        raise UsageError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from None
-
-
-def checkpoint_note(run_dir):
-    """What a run stopped by an error can continue from, for its error message."""
-    path = os.path.join(run_dir, "last.pt")
-    if not os.path.exists(path):
-        return f"no checkpoint was written yet (last.pt comes every --checkpoint-freq updates) in {run_dir}"
-    return f"the last good checkpoint is {path} (step {load_checkpoint(path)['global_step']})"
-
-
-def policy(agent, device, obs_key):
-    """The deterministic policy obs -> actions (mean action), for evaluation."""
-
-    def act(obs):
-        with torch.no_grad():
-            x, psi = torch.as_tensor(obs[obs_key], device=device), torch.as_tensor(obs["params"], device=device)
-            return agent.act(x, psi).cpu().numpy()
-
-    return act
-
-
-def evaluate_policy(agent, device, pairs, args):
-    name = env_name(args)
-    act = policy(agent, device, envs.OBS_KEYS[name])
-    return envs.evaluate(
-        act, name, pairs, num_envs=args.eval_envs, asynchronous=args.async_envs, max_steps=args.max_episode_steps
-    )
-
-
-def record_video(agent, device, pair, args, path, max_frames=300):
-    """One deterministic episode on (psi, seed), rendered to an animated GIF (every k-th frame, <= max_frames)."""
-    from PIL import Image  # only needed here
-
-    env = gym.make(
-        args.env_id,
-        render_mode="rgb_array",
-        **({} if args.max_episode_steps is None else {"max_episode_steps": args.max_episode_steps}),
-    )
-    act, (psi, seed) = policy(agent, device, envs.OBS_KEYS[env_name(args)]), pair
-    obs, _ = env.reset(seed=int(seed), options={"params": psi})
-    frames, done = [env.render()], False
-    while not done:
-        batch = {k: v[None] for k, v in obs.items()}
-        obs, _, terminated, truncated, _ = env.step(np.clip(act(batch)[0], env.action_space.low, env.action_space.high))
-        frames.append(env.render())
-        done = terminated or truncated
-    env.close()
-    every = math.ceil(len(frames) / max_frames)
-    images = [Image.fromarray(f) for f in frames[::every]]
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    images[0].save(
-        path, save_all=True, append_images=images[1:], duration=int(1000 * every / env.metadata["render_fps"]), loop=0
-    )
+def bootstrap_truncations(reward, terminations, truncations, infos, agent, gamma, obs_key, device):
+    """r + gamma V(final observation) where a time limit truncated the episode: a truncation is not a terminal state."""
+    truncated_only = truncations & ~terminations
+    if not truncated_only.any():
+        return reward
+    final = infos["final_obs"][truncated_only]
+    with torch.no_grad():
+        fx = torch.as_tensor(np.stack([o[obs_key] for o in final]), device=device)
+        fpsi = torch.as_tensor(np.stack([o["params"] for o in final]), device=device)
+        reward = reward.astype(np.float64)
+        reward[truncated_only] += gamma * agent.get_value(fx, fpsi).flatten().cpu().numpy()
+    return reward
 
 
 def main(args):
     # run setup (a resumed run continues in its own directory with its own arguments)
-    ckpt = None
-    if args.resume is not None:
-        ckpt = load_checkpoint(args.resume)
-        runs_dir, run_name = os.path.split(os.path.dirname(os.path.abspath(args.resume)))  # wherever the run now lies
-        overrides = {"resume": args.resume, "runs_dir": runs_dir, "run_name": run_name}
-        if args.total_timesteps is not None:  # given with --resume: the run is extended (or shortened)
-            overrides["total_timesteps"] = args.total_timesteps
-        args = Args(**{**ckpt["args"], **overrides})
-    args = fill_defaults(args)
-    if args.total_timesteps is None:
-        args.total_timesteps = 1_000_000  # the paper's 1M steps per run
-    check_args(args)
-    name = env_name(args)
-    obs_key = envs.OBS_KEYS[name]  # the observation x ("state" or "image"); psi is obs["params"]
+    args, ckpt = envs.resume_args(args, Args)
+    envs.check_args(args, curriculum_checks)
+    obs_key = envs.OBS_KEYS[args.env]  # the observation x ("state" or "image"); psi is obs["params"]
     args.batch_size = int(args.num_envs * args.num_steps)
     args.num_iterations = max(1, args.total_timesteps // args.batch_size)
-    if args.run_name is None:
-        args.run_name = f"{name}__{method_name(args)}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.runs_dir, args.run_name)
-    os.makedirs(run_dir, exist_ok=True)
-    writer = SummaryWriter(run_dir)
-    atexit.register(writer.close)  # every exit, an error's included, flushes the TensorBoard events
-    if ckpt is None:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    run_dir, writer = envs.open_run(args, method_name(args), resumed=ckpt is not None)  # TensorBoard events in run_dir
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -568,7 +437,9 @@ def main(args):
     agent = make_agent(args, vec.single_observation_space, vec.single_action_space).to(device)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: ~20% faster steps
     curriculum = Curriculum(args)
-    eval_pairs = envs.eval_set(name)[: args.eval_episodes]
+    models = {"agent": agent, "optimizer": optimizer, "curriculum": curriculum, "vec": vec}  # what last.pt holds
+    eval_pairs = envs.eval_set(args.env)[: args.eval_episodes]
+    eval_kwargs = dict(device=device, num_envs=args.eval_envs, asynchronous=args.async_envs, max_steps=args.max_episode_steps)
     act_low, act_high = vec.single_action_space.low, vec.single_action_space.high
 
     # ALGO Logic: Storage setup
@@ -588,58 +459,15 @@ def main(args):
     queued = curriculum.sample(args.num_envs)  # psi of each env's next episode (taken at its autoreset)
     vec.set_attr("next_params", list(queued))
     if ckpt is not None:
-        agent.load_state_dict(ckpt["agent"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        curriculum.load_state_dict(ckpt["curriculum"])
+        next_obs = envs.restore_checkpoint(ckpt, **models, device=device)
         global_step, start_iteration, progress = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["progress"]
-        random.setstate(ckpt["rng"]["python"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        if device.type == "cuda" and ckpt["rng"]["cuda"]:
-            torch.cuda.set_rng_state_all(ckpt["rng"]["cuda"])
-        for i, record in enumerate(ckpt["env_records"]):
-            next_obs, _ = vec.reset(options={"reset_mask": np.arange(args.num_envs) == i, "replay": record})
         queued = np.array(ckpt["queued"])
-        vec.set_attr("next_params", list(queued))
-        print(f"resumed {args.resume} at step {global_step}", flush=True)
     episode_x0 = [next_obs[obs_key][i].copy() for i in range(args.num_envs)] if ckpt is None else ckpt["episode_x0"]
     next_done = torch.zeros(args.num_envs).to(device)
-    timers = dict.fromkeys(["env", "inference", "update", "curriculum", "eval"], 0.0)
+    timer = envs.PhaseTimer(["env", "inference", "update", "curriculum", "eval"])
     start_time, start_step, last_print, train_time_before = time.time(), global_step, 0.0, progress["train_time"]
-    stop_requested = stop_on_ctrl_c()
-
-    def checkpoint(name, iteration):
-        state = {
-            "agent": agent.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "curriculum": curriculum.state_dict(),
-            "global_step": global_step,
-            "iteration": iteration,
-            "rng": {"python": random.getstate(), "torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state_all()},
-            "args": asdict(args),
-            "progress": progress,
-            "env_records": vec.get_attr("record"),
-            "queued": queued.tolist(),
-            "episode_x0": episode_x0,
-        }
-        save_atomic(state, os.path.join(run_dir, name))
-
-    def run_eval():
-        t0 = time.time()
-        records = evaluate_policy(agent, device, eval_pairs, args)
-        if args.capture_video:
-            record_video(agent, device, eval_pairs[0], args, os.path.join(run_dir, "videos", f"eval_{global_step}.gif"))
-        returns = np.array([r["return"] for r in records])
-        progress["eval_curve"].append((global_step, float(returns.mean()), float(returns.std())))
-        writer.add_scalar("eval/mean_return", returns.mean(), global_step)
-        writer.add_scalar("eval/std_return", returns.std(), global_step)
-        writer.add_scalar("eval/iqm_return", envs.iqm(returns), global_step)
-        if progress["best"] is None or returns.mean() > progress["best"][1]:
-            progress["best"] = (global_step, float(returns.mean()))
-            save_atomic(
-                {"agent": agent.state_dict(), "global_step": global_step, "args": asdict(args)},
-                os.path.join(run_dir, "best.pt"),
-            )
-        timers["eval"] += time.time() - t0
+    stop_requested = envs.stop_on_ctrl_c()
+    run_log = {"progress": progress, "run_dir": run_dir, "writer": writer, "args": args}  # for evaluation and the test
 
     for iteration in range(start_iteration, args.num_iterations + 1):
         # Annealing the rate if instructed to do so.
@@ -654,27 +482,19 @@ def main(args):
             dones[step] = next_done
 
             # ALGO LOGIC: action logic
-            t0 = time.time()
+            timer.lap()
             with torch.no_grad():
                 action, logprob, _, value = agent.get_action_and_value(obs_x[step], obs_psi[step])
                 values[step] = value.flatten()
             actions[step] = action
             logprobs[step] = logprob
-            t1 = time.time()
+            timer.lap("inference")
 
             # TRY NOT TO MODIFY: execute the game and log data.
             next_obs, reward, terminations, truncations, infos = vec.step(np.clip(action.cpu().numpy(), act_low, act_high))
-            timers["env"] += time.time() - t1
-            timers["inference"] += t1 - t0
+            timer.lap("env")
             next_done_np = np.logical_or(terminations, truncations)
-            truncated_only = truncations & ~terminations
-            if truncated_only.any():  # a time limit is not a terminal state: bootstrap with V(final observation)
-                final = infos["final_obs"][truncated_only]
-                with torch.no_grad():
-                    fx = torch.as_tensor(np.stack([o[obs_key] for o in final]), device=device)
-                    fpsi = torch.as_tensor(np.stack([o["params"] for o in final]), device=device)
-                    reward = reward.astype(np.float64)
-                    reward[truncated_only] += args.gamma * agent.get_value(fx, fpsi).flatten().cpu().numpy()
+            reward = bootstrap_truncations(reward, terminations, truncations, infos, agent, args.gamma, obs_key, device)
             rewards[step] = torch.as_tensor(reward, device=device).view(-1)
             next_done = torch.as_tensor(next_done_np, dtype=torch.float32, device=device)
             if next_done_np.any():
@@ -683,15 +503,15 @@ def main(args):
                     ep_return, ep_length = float(final_info["episode"]["r"][i]), int(final_info["episode"]["l"][i])
                     writer.add_scalar("charts/episodic_return", ep_return, global_step)
                     writer.add_scalar("charts/episodic_length", ep_length, global_step)
-                    disc_return = float(final_info["discounted_return"][i])
-                    curriculum.record_episode(final_info["params"][i], ep_return, disc_return, episode_x0[i])
+                    discounted = float(final_info["discounted_return"][i])  # SPRL compares it with V
+                    curriculum.record_episode(final_info["params"][i], ep_return, discounted, episode_x0[i])
                     episode_x0[i] = next_obs[obs_key][i].copy()
                     progress["last_return"] = ep_return
                 queued[next_done_np] = curriculum.sample(int(next_done_np.sum()))
                 vec.set_attr("next_params", list(queued))
 
         # bootstrap value if not done
-        t0 = time.time()
+        timer.lap()
         with torch.no_grad():
             next_value = agent.get_value(
                 torch.as_tensor(next_obs[obs_key], device=device), torch.as_tensor(next_obs["params"], device=device)
@@ -754,88 +574,57 @@ def main(args):
 
         if not all(torch.isfinite(v).all() for v in (loss, b_values, *agent.parameters())):
             msg = f"non-finite loss, values or weights after the update at step {global_step}"
-            raise FloatingPointError(f"{msg}; {checkpoint_note(run_dir)}")
+            raise FloatingPointError(f"{msg}; {envs.checkpoint_note(run_dir)}")
         y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
         var_y = np.var(y_true)
         explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
-        timers["update"] += time.time() - t0
+        timer.lap("update")
 
-        # CURRICULUM: move psi_t with the value's gradient, then give the envs' next episodes the new bounds
-        t0 = time.time()
-        try:
-            cur_log = curriculum.update(agent, b_x, b_psi, iteration, args.num_iterations)
-        except FloatingPointError as e:
-            raise FloatingPointError(f"{e}; {checkpoint_note(run_dir)}") from None
+        # CURRICULUM: move the curriculum with this batch, then give the envs' next episodes the new distribution
+        cur_log = curriculum.update(agent, b_x, b_psi, iteration, args.num_iterations)
         queued = curriculum.sample(args.num_envs)
         vec.set_attr("next_params", list(queued))
         summary = curriculum.summary()
         progress["curriculum_curve"].append((global_step, summary))
         for k, v in {**summary, **cur_log}.items():
             writer.add_scalar(f"curriculum/{k}", v, global_step)
-        timers["curriculum"] += time.time() - t0
+        timer.lap("curriculum")
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-        writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
-        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
-        writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
-        writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
-        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
-        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
-        writer.add_scalar("losses/explained_variance", explained_var, global_step)
+        losses = {"value_loss": v_loss.item(), "policy_loss": pg_loss.item(), "entropy": entropy_loss.item()}
+        losses.update(approx_kl=approx_kl.item(), old_approx_kl=old_approx_kl.item(), clipfrac=np.mean(clipfracs))
+        for k, v in {**losses, "explained_variance": explained_var}.items():
+            writer.add_scalar(f"losses/{k}", v, global_step)
         elapsed = time.time() - start_time
-        sps = int((global_step - start_step) / max(elapsed - timers["eval"], 1e-9))
+        sps = int((global_step - start_step) / max(elapsed - timer.totals["eval"], 1e-9))
         writer.add_scalar("charts/SPS", sps, global_step)
-        for k, v in timers.items():
-            writer.add_scalar(f"time/{k}_s", v, global_step)
+        timer.log(writer, global_step)
 
-        # evaluation on E_eval, best.pt, last.pt
+        # evaluation on E_eval (paper §5: every 10k steps; the best mean return's weights are best.pt), then last.pt
         is_last = iteration == args.num_iterations
         if global_step // args.eval_freq > (global_step - args.batch_size) // args.eval_freq or is_last:
-            run_eval()
+            timer.lap()
+            envs.evaluate_during_training(agent, args.env, eval_pairs, step=global_step, **run_log, **eval_kwargs)
+            timer.lap("eval")
         progress["train_time"] = train_time_before + time.time() - start_time
         if iteration % args.checkpoint_freq == 0 or is_last or stop_requested:
-            checkpoint("last.pt", iteration)
+            loop = {"global_step": global_step, "iteration": iteration, "progress": progress, "queued": queued.tolist()}
+            envs.save_checkpoint(os.path.join(run_dir, "last.pt"), args=args, **models, **loop, episode_x0=episode_x0)
         if stop_requested and not is_last:
             print(f"stopped at step {global_step}; continue with --resume {os.path.join(run_dir, 'last.pt')}", file=sys.stderr)
             raise SystemExit(130)
         if time.time() - last_print > 10 or is_last:
             last_print = time.time()
             eta = (args.num_iterations - iteration) * elapsed / max(iteration - start_iteration + 1, 1)
-            best, last = progress["best"][1] if progress["best"] else float("nan"), progress.get("last_return", float("nan"))
-            print(
-                f"step {global_step}/{args.total_timesteps} | SPS {sps} | return {last:.1f} | best eval {best:.1f}"
-                f" | {curriculum.describe()} | ETA {eta / 60:.1f} min",
-                flush=True,
-            )
+            envs.print_progress(global_step, args.total_timesteps, sps, progress, curriculum.describe(), eta)
     vec.close()
     signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on, Ctrl-C stops at once
 
-    # final test of best.pt on E_test, results.json
-    best = torch.load(os.path.join(run_dir, "best.pt"), map_location=device, weights_only=False)
-    agent.load_state_dict(best["agent"])
-    t0 = time.time()
-    records = evaluate_policy(agent, device, envs.test_set(name)[: args.test_episodes], args)
-    test = envs.aggregate(records, name)
-    for k, v in test.items():
-        writer.add_scalar(f"test/{k}", v, global_step)
-    path = envs.write_results(
-        os.path.join(run_dir, "results.json"),
-        args=asdict(args),
-        env=name,
-        method=method_name(args),
-        seed=args.seed,
-        train_time_s=progress["train_time"],
-        eval_curve=progress["eval_curve"],
-        curriculum_curve=progress["curriculum_curve"],
-        best_step=best["global_step"],
-        test=test,
-        test_episodes=records,
-        extra={"timers_s": timers, "test_time_s": time.time() - t0},
-    )
+    # final test of best.pt on E_test (paper §5), results.json
+    extra = {"timers_s": timer.totals}
+    path = envs.final_test(agent, args.env, method=method_name(args), step=global_step, extra=extra, **run_log, **eval_kwargs)
     writer.close()
-    print(f"test on {len(records)} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")
-    print(f"results: {path}")
     return path
 
 
@@ -844,7 +633,7 @@ if __name__ == "__main__":
     script = os.path.basename(__file__)
     try:
         main(cli_args)
-    except UsageError as e:
+    except envs.UsageError as e:
         print(f"{script}: error: {e}", file=sys.stderr)
         sys.exit(2)
     except FloatingPointError as e:  # the NaN guard: its message says which checkpoint holds the last good state

@@ -1,4 +1,4 @@
-"""CarRacing with a parameterised track and obstacles: psi = (kappa, p) (SPEC §2.1).
+"""CarRacing with a parameterised track and obstacles: psi = (kappa, p) (docs/envs.md).
 
 * kappa -- track turn rate: the cap on the heading change per 3.5 m track step (gymnasium's module constant
   ``TRACK_TURN_RATE``, 0.31). It only sharpens the hairpins: the checkpoints, hence the track's overall shape,

@@ -1,4 +1,4 @@
-"""Parameter spaces psi of the two benchmark environments (SPEC §2 and §5).
+"""Parameter spaces psi of the two benchmark environments (paper §5, tables 3-4; docs/envs.md).
 
 Each space carries three nested ranges:
 

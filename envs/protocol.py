@@ -1,4 +1,4 @@
-"""The benchmark protocol (SPEC §3): fixed evaluation sets, the evaluation runner, aggregates and results files.
+"""The benchmark protocol: fixed evaluation sets, the evaluation runner, aggregates and results files.
 
 Every method is evaluated by this code on the same environments, which is what makes the tables comparable:
 
@@ -15,7 +15,7 @@ Every method is evaluated by this code on the same environments, which is what m
   its own pair.
 * **Aggregates.** ``aggregate(records, name)``: mean, std and IQM (``iqm``) of the returns and the paper's
   metrics of that env.
-* **Results.** ``write_results`` / ``read_results``: one ``results.json`` per run (SPEC §3), the only input of
+* **Results.** ``write_results`` / ``read_results``: one ``results.json`` per run, the only input of
   the report.
 """
 
@@ -281,6 +281,102 @@ def evaluate(
     return records  # type: ignore[return-value]  # all filled: done == len(todo)
 
 
+def agent_policy(agent, name: str, device="cpu") -> Callable[[Any], Any]:
+    """The deterministic policy of a training script's agent, ``obs -> agent.act(x, psi)`` (the mean action)."""
+    import torch  # lazily: the environments themselves do not need torch
+
+    from envs import OBS_KEYS
+
+    key = OBS_KEYS[name]
+
+    def act(obs):
+        with torch.no_grad():
+            x, psi = torch.as_tensor(obs[key], device=device), torch.as_tensor(obs["params"], device=device)
+            return agent.act(x, psi).cpu().numpy()
+
+    return act
+
+
+def evaluate_agent(agent, name: str, pairs, *, device="cpu", **kwargs) -> list[dict]:
+    """:func:`evaluate` with a training script's agent (its deterministic policy); ``kwargs`` go to ``evaluate``."""
+    return evaluate(agent_policy(agent, name, device), name, pairs, **kwargs)
+
+
+def record_gif(agent, name: str, pair, path, *, device="cpu", max_steps: int | None = None, max_frames: int = 300):
+    """One deterministic episode of the agent on ``pair = (psi, seed)``, rendered to an animated GIF (every k-th
+    frame, at most ``max_frames``)."""
+    from PIL import Image  # only needed here
+
+    env = gym.make(_env_id(name), render_mode="rgb_array", **({} if max_steps is None else {"max_episode_steps": max_steps}))
+    act, (psi, seed) = agent_policy(agent, name, device), pair
+    obs, _ = env.reset(seed=int(seed), options={"params": psi})
+    frames, done = [env.render()], False
+    while not done:
+        batch = {k: v[None] for k, v in obs.items()}
+        obs, _, terminated, truncated, _ = env.step(np.clip(act(batch)[0], env.action_space.low, env.action_space.high))
+        frames.append(env.render())
+        done = terminated or truncated
+    env.close()
+    every = -(-len(frames) // max_frames)
+    images = [Image.fromarray(f) for f in frames[::every]]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    duration = int(1000 * every / env.metadata["render_fps"])
+    images[0].save(path, save_all=True, append_images=images[1:], duration=duration, loop=0)
+
+
+def evaluate_during_training(agent, name: str, pairs, *, step: int, progress: dict, run_dir, writer, args, **kwargs):
+    """One evaluation during training (paper §5): the deterministic policy on E_eval; its mean and std go to
+    ``progress["eval_curve"]`` and TensorBoard, and a new best mean saves the weights as ``best.pt`` (model
+    selection). With ``args.capture_video`` the first pair's episode is saved as a GIF. ``kwargs`` go to
+    :func:`evaluate` (``device`` to the policy)."""
+    from envs.replay import save_atomic
+
+    returns = np.array([r["return"] for r in evaluate_agent(agent, name, pairs, **kwargs)])
+    if args.capture_video:
+        gif = os.path.join(run_dir, "videos", f"eval_{step}.gif")
+        record_gif(agent, name, pairs[0], gif, device=kwargs.get("device", "cpu"), max_steps=kwargs.get("max_steps"))
+    progress["eval_curve"].append((step, float(returns.mean()), float(returns.std())))
+    writer.add_scalar("eval/mean_return", returns.mean(), step)
+    writer.add_scalar("eval/std_return", returns.std(), step)
+    writer.add_scalar("eval/iqm_return", iqm(returns), step)
+    if progress["best"] is None or returns.mean() > progress["best"][1]:
+        progress["best"] = (step, float(returns.mean()))
+        weights = {"agent": agent.state_dict(), "global_step": step, "args": dataclasses.asdict(args)}
+        save_atomic(weights, os.path.join(run_dir, "best.pt"))
+
+
+def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, writer, step: int, extra: dict, **kwargs):
+    """The final test (paper §5): ``best.pt`` on the first ``args.test_episodes`` pairs of E_test, aggregated and
+    written with the run's curves to ``results.json``. ``kwargs`` go to :func:`evaluate`. Returns the path of
+    ``results.json``."""
+    from envs.replay import load_checkpoint
+
+    best = load_checkpoint(os.path.join(run_dir, "best.pt"))
+    agent.load_state_dict(best["agent"])
+    t0 = time.time()
+    records = evaluate_agent(agent, name, test_set(name)[: args.test_episodes], **kwargs)
+    test = aggregate(records, name)
+    for k, v in test.items():
+        writer.add_scalar(f"test/{k}", v, step)
+    path = write_results(
+        os.path.join(run_dir, "results.json"),
+        args=dataclasses.asdict(args),
+        env=name,
+        method=method,
+        seed=args.seed,
+        train_time_s=progress["train_time"],
+        eval_curve=progress["eval_curve"],
+        curriculum_curve=progress["curriculum_curve"],
+        best_step=best["global_step"],
+        test=test,
+        test_episodes=records,
+        extra={**extra, "test_time_s": time.time() - t0},
+    )
+    print(f"test on {test['n']} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")
+    print(f"results: {path}")
+    return path
+
+
 # -- aggregates --------------------------------------------------------------------------------------------------
 def iqm(values: Iterable[float]) -> float:
     """Interquartile mean (rliable; ``scipy.stats.trim_mean(x, 0.25)``): drop int(n/4) values from each end, average."""
@@ -329,7 +425,7 @@ _METRICS: dict[str, Callable[[Sequence[Mapping]], dict]] = {"walker": _walker_me
 
 def aggregate(records: Sequence[Mapping], name: str) -> dict:
     """Aggregates of episode records of env ``name``: returns (``mean``, ``std`` (population, ddof 0), ``iqm``,
-    ``n``), mean ``length`` and the env's metrics (SPEC §2).
+    ``n``), mean ``length`` and the env's metrics (paper §5).
 
     walker: ``pit_fall_ratio`` (Σ pit_falls / max(1, Σ pits_encountered)), ``slope_failure_ratio`` and
     ``slip_failure_ratio`` (episodes with that failure / all episodes), mean ``walking_steps`` and ``distance``.

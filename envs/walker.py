@@ -1,4 +1,4 @@
-"""BipedalWalker with parameterised terrain: psi = (f, rho, s) (SPEC §2.2).
+"""BipedalWalker with parameterised terrain: psi = (f, rho, s) (docs/envs.md).
 
 * f   -- terrain friction (gymnasium's ``FRICTION``). Box2D mixes friction as sqrt(f_ground * f_leg) and the
   legs keep Box2D's default 0.2, so the effective contact friction is mu = sqrt(0.2 f): 0.63-0.78 over the
@@ -262,7 +262,7 @@ class BipedalWalkerTerrain(EpisodeParams, BipedalWalker):
         return False
 
     def _classify_failure(self, hull_x: float) -> str:
-        """Label a -100 termination: pit > slip > slope > other (SPEC §2.2)."""
+        """Label a -100 termination: pit > slip > slope > other (docs/envs.md)."""
         if self.game_over:
             x_contact = hull_x
             for edge in self.hull.contacts:

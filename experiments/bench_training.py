@@ -46,7 +46,8 @@ def raw_throughput(module, steps: int, seed: int = 0) -> float:
     args = module.Args()
     cls = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
     vec = cls(
-        [module.make_env(args.env_id, None) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+        [module.make_env(args.env_id, None, args.gamma) for _ in range(args.num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
     vec.reset(seed=seed)
     rng = np.random.default_rng(seed)
@@ -98,15 +99,12 @@ def main() -> None:
     projected = 1_000_000 / sps
     print(f"projected 1M steps, training only: {projected / 60:.1f} min")
     if cli.eval_seconds:
-        import torch
-
         env = gym.make(args.env_id)
         agent = module.make_agent(args, env.observation_space, env.action_space).eval()
         env.close()
         t0 = time.perf_counter()
-        module.evaluate_policy(
-            agent, torch.device("cpu"), module.envs.eval_set(module.env_name(args))[: args.eval_episodes], args
-        )
+        pairs = module.envs.eval_set(args.env)[: args.eval_episodes]
+        module.envs.evaluate_agent(agent, args.env, pairs, num_envs=args.eval_envs, asynchronous=args.async_envs)
         one_eval = time.perf_counter() - t0
         n_evals = 1_000_000 // args.eval_freq
         print(f"one E_eval evaluation ({args.eval_episodes} episodes, untrained agent): {one_eval:.1f} s")

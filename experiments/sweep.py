@@ -54,7 +54,7 @@ METHODS: dict[str, tuple[str, str | dict[str, str]]] = {
     "reparam-r": ("baselines/reverse.py", "--env {env}"),  # its results.json says method "reverse"
     "reparam": ("reparam_ppo_{env}.py", ""),
     "reparam-m": ("reparam_ppo_{env}.py", "--beta 1.0"),
-    # SPEC §5: Reparam-A is built on the best Reparam of each env: beta 1.0 on CarRacing, 0.0 on the walker.
+    # Reparam-A is built on the best Reparam of each env: beta 1.0 on CarRacing, 0.0 on the walker.
     "reparam-a": ("reparam_ppo_{env}.py", {"walker": "--bidirectional", "carracing": "--bidirectional --beta 1.0"}),
 }
 ENVS = ("walker", "carracing")

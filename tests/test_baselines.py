@@ -26,7 +26,7 @@ def bl():
 
 
 def make(module, env, **kw):
-    return module.Curriculum(module.fill_defaults(module.Args(env=env, **kw)))
+    return module.Curriculum(module.Args(env=env, **kw))
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,7 @@ def agents(bl):
     m, out = bl["frontier"], {}
     for env, e in (("carracing", envs.CarRacingObstacles()), ("walker", envs.BipedalWalkerTerrain())):
         torch.manual_seed(0)
-        out[env] = m.make_agent(m.fill_defaults(m.Args(env=env)), e.observation_space, e.action_space)
+        out[env] = m.make_agent(m.Args(env=env), e.observation_space, e.action_space)
     assert isinstance(out["carracing"], m.CNNAgent) and isinstance(out["walker"], m.MLPAgent)
     return out
 
@@ -65,10 +65,10 @@ def toy_problem(seed=1, n=200):
 # -- env-dependent defaults -----------------------------------------------------------------------------------
 @pytest.mark.parametrize("env", ENVS)
 @pytest.mark.parametrize("name", METHODS)
-def test_fill_defaults_takes_the_envs_values(bl, name, env):
+def test_args_take_the_envs_defaults(bl, name, env):
     m = bl[name]
-    args = m.fill_defaults(m.Args(env=env))
-    assert m.env_name(args) == env and args.env_id == envs.ENV_IDS[env]
+    args = m.Args(env=env)
+    assert args.env == env and args.env_id == envs.ENV_IDS[env]
     lr = {"carracing": 6e-4 if name == "vanilla" else 5e-4, "walker": 3e-4}[env]
     assert (args.learning_rate, args.async_envs, args.torch_threads) == (
         lr,
@@ -83,10 +83,12 @@ def test_fill_defaults_takes_the_envs_values(bl, name, env):
         assert args.init_bound == tuple(bound.tolist())
     if name == "frontier":
         assert args.delta == {"carracing": (0.001, 0.0001), "walker": (0.001, 0.0001, 0.0001)}[env]
-    m.check_args(args)  # the defaults are valid
-    assert m.fill_defaults(m.Args(env=env, learning_rate=1e-3, async_envs=False)).learning_rate == 1e-3
-    assert m.fill_defaults(m.Args(env=env, async_envs=False)).async_envs is False
+    envs.check_args(args, m.curriculum_checks)  # the defaults are valid
+    assert m.Args(env=env, learning_rate=1e-3, async_envs=False).learning_rate == 1e-3
+    assert m.Args(env=env, async_envs=False).async_envs is False
     assert m.method_name(args) == METHODS[name]
+    with pytest.raises(envs.UsageError, match="--env must be one of"):
+        m.Args(env="mars")  # Args built in Python: tyro would reject it on the command line
 
 
 # -- Vanilla, Random, Manual ----------------------------------------------------------------------------------
@@ -314,8 +316,8 @@ def test_bad_env_on_the_command_line_names_the_options(tmp_path):
 )
 def test_bad_curriculum_arguments_are_one_clear_line(bl, name, env, bad, needle):
     m = bl[name]
-    with pytest.raises(m.UsageError) as e:
-        m.check_args(m.fill_defaults(m.Args(env=env, **bad)))
+    with pytest.raises(envs.UsageError) as e:
+        envs.check_args(m.Args(env=env, **bad), m.curriculum_checks)
     assert needle in str(e.value) and "\n" not in str(e.value)
 
 

@@ -1,0 +1,120 @@
+"""What every training script shares and is not the algorithm: argument checks, Ctrl-C handling, phase timers.
+
+The evaluation runs (``evaluate_agent``, ``record_gif``) live beside ``evaluate`` in ``envs.protocol``, the
+checkpoint I/O (``save_checkpoint``, ``restore_checkpoint``) beside the episode replay in ``envs.replay``.
+"""
+
+from __future__ import annotations
+
+import atexit
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from envs.params import param_space
+
+
+class UsageError(Exception):
+    """Bad arguments or an unreadable checkpoint: the scripts report it as one line and exit with code 2."""
+
+
+def check_args(args, curriculum_checks: Callable[[Any, int], Iterable[tuple[str, bool, Any]]] | None = None) -> None:
+    """Reject impossible PPO and protocol settings with one clear line instead of a traceback deep in the loop.
+
+    ``curriculum_checks(args, batch_size)``: the script's own ``(message, ok, value)`` triples (it may also raise a
+    ``ValueError`` that names a parameter and its range); the first failure is reported.
+    """
+    from envs.protocol import eval_set, test_set  # lazily: envs.protocol is imported after this module
+
+    param_space(args.env)  # an unknown env is a ValueError naming the known ones
+    batch_size = args.num_envs * args.num_steps
+    n_eval, n_test = len(eval_set(args.env)), len(test_set(args.env))
+    positive = ["num_envs", "num_steps", "num_minibatches", "update_epochs", "learning_rate", "clip_coef", "max_grad_norm"]
+    positive += ["eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq", "torch_threads"]
+    checks = [(f"--{n} must be > 0", getattr(args, n) > 0, getattr(args, n)) for n in positive]
+    checks += [(f"--{n} must be in (0, 1]", 0 < getattr(args, n) <= 1, getattr(args, n)) for n in ["gamma", "gae_lambda"]]
+    checks += [(f"--{n} must be >= 0", getattr(args, n) >= 0, getattr(args, n)) for n in ["ent_coef", "vf_coef"]]
+    limit, total = args.max_episode_steps, args.total_timesteps
+    checks += [
+        ("--total-timesteps must be > 0", total is None or total > 0, total),  # None: 1M, or a resumed run's own
+        (  # advantage normalisation takes a std over the minibatch: one sample would give NaN
+            f"--num-minibatches must be <= {batch_size // 2} (batch size {batch_size}: minibatches of >= 2 samples)",
+            2 * args.num_minibatches <= batch_size,
+            args.num_minibatches,
+        ),
+        ("--max-episode-steps must be > 0", limit is None or limit > 0, limit),
+        (f"--eval-episodes must be <= {n_eval}", args.eval_episodes <= n_eval, args.eval_episodes),
+        (f"--test-episodes must be <= {n_test}", args.test_episodes <= n_test, args.test_episodes),
+    ]
+    try:  # a parameter space's own message names the parameter and its range
+        checks += list(curriculum_checks(args, batch_size)) if curriculum_checks is not None else []
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    for message, ok, value in checks:
+        if not ok:
+            raise UsageError(f"{message.replace('_', '-')}, got {value}")
+
+
+def stop_on_ctrl_c() -> list:
+    """First Ctrl-C: the loop finishes its update, writes last.pt and stops (the list is non-empty then).
+    A second one stops at once."""
+    requested: list = []
+
+    def handler(signum, frame):
+        if requested:
+            raise KeyboardInterrupt
+        requested.append(signum)
+        print("\nCtrl-C: finishing this update to write last.pt (press again to stop at once)", file=sys.stderr, flush=True)
+
+    signal.signal(signal.SIGINT, handler)
+    return requested
+
+
+class PhaseTimer:
+    """Wall time per phase of the loop: ``lap(name)`` adds the time since the previous lap to ``totals[name]``;
+    ``lap()`` only restarts the clock."""
+
+    def __init__(self, names: Iterable[str]):
+        self.totals = dict.fromkeys(names, 0.0)
+        self._last = time.time()
+
+    def lap(self, name: str | None = None) -> None:
+        now = time.time()
+        if name is not None:
+            self.totals[name] += now - self._last
+        self._last = now
+
+    def log(self, writer, step: int) -> None:
+        for k, v in self.totals.items():
+            writer.add_scalar(f"time/{k}_s", v, step)
+
+
+def open_run(args, method: str, resumed: bool):
+    """The run directory ``runs_dir/run_name`` (default name ``{env}__{method}__{seed}__{timestamp}``) and its
+    TensorBoard writer, closed (flushed) at every exit, an error's included; a new run logs its arguments."""
+    import dataclasses
+    import os
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    if args.run_name is None:
+        args.run_name = f"{args.env}__{method}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.runs_dir, args.run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    writer = SummaryWriter(run_dir)
+    atexit.register(writer.close)
+    if not resumed:
+        table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+    return run_dir, writer
+
+
+def print_progress(step: int, total: int, sps: int, progress: dict, curriculum: str, eta_s: float) -> None:
+    """The console line of a training run."""
+    best, last = progress["best"][1] if progress["best"] else float("nan"), progress.get("last_return", float("nan"))
+    line = (
+        f"step {step}/{total} | SPS {sps} | return {last:.1f} | best eval {best:.1f} | {curriculum} | ETA {eta_s / 60:.1f} min"
+    )
+    print(line, flush=True)
