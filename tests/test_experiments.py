@@ -267,3 +267,66 @@ def test_figures_writes_the_benchmark_grid(tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=ENV)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+
+
+# -- play ---------------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    """best.pt of a real 1000-step walker Reparam run."""
+    runs = tmp_path_factory.mktemp("play")
+    cmd = [sys.executable, str(ROOT / "reparam_ppo_walker.py"), "--total-timesteps", "1000", "--eval-episodes", "1"]
+    cmd += [
+        "--test-episodes",
+        "1",
+        "--max-episode-steps",
+        "50",
+        "--eval-envs",
+        "1",
+        "--runs-dir",
+        str(runs),
+        "--run-name",
+        "r",
+    ]
+    subprocess.run(cmd, check=True, capture_output=True, env=ENV, cwd=ROOT, timeout=300)
+    return runs / "r" / "best.pt"
+
+
+def test_play_prints_every_episode_and_writes_a_gif(tiny_checkpoint, tmp_path, capsys):
+    play = load_script(ROOT / "experiments" / "play.py")
+    gif = tmp_path / "agent.gif"
+    argv = [str(tiny_checkpoint), "--params", "2.9", "0.2", "0.01", "--seed", "7", "--episodes", "2", "--gif", str(gif)]
+    assert play.main([*argv, "--max-episode-steps", "120"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "walker, psi = (f=2.9, rho=0.2, s=0.01)"
+    assert out[1].startswith("seed 7: return ") and out[2].startswith("seed 8: return ") and "pit_falls" in out[1]
+    # the same episodes as the protocol's evaluation of that agent
+    agent, name = play.load_agent(str(tiny_checkpoint))
+    pairs = [((2.9, 0.2, 0.01), 7), ((2.9, 0.2, 0.01), 8)]
+    records = envs.evaluate_agent(agent, name, pairs, num_envs=1, asynchronous=False, max_steps=120)
+    assert [f"return {r['return']:.1f} in {r['length']} steps" in line for r, line in zip(records, out[1:3])] == [True, True]
+    from PIL import Image
+
+    assert Image.open(gif).n_frames > 5
+    assert play.main([str(tiny_checkpoint), "--max-episode-steps", "120"]) == 0  # default psi, one episode
+    assert capsys.readouterr().out.startswith("walker, psi = (f=2.5, rho=0, s=0)\nseed 0: return")
+
+
+def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
+    import torch
+
+    play = load_script(ROOT / "experiments" / "play.py")
+    corrupt, foreign = tmp_path / "corrupt.pt", tmp_path / "foreign.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    torch.save({"weights": 1}, foreign)
+    for argv, needle in (
+        ([str(tmp_path / "missing.pt")], "no checkpoint at"),
+        ([str(corrupt)], f"cannot read checkpoint {corrupt}"),
+        ([str(foreign)], "is not a checkpoint of a training script"),
+        ([str(tiny_checkpoint), "--params", "2.5", "1.5", "0"], "rho=1.5 is outside its valid range [0, 1]"),
+        ([str(tiny_checkpoint), "--params", "2.5"], "must have length 3"),
+        ([str(tiny_checkpoint), "--episodes", "0"], "--episodes must be >= 1"),
+        ([str(tiny_checkpoint), "--max-episode-steps", "0"], "--max-episode-steps must be >= 1"),
+    ):
+        assert play.main(argv) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1, (argv, err)

@@ -1,0 +1,138 @@
+"""Watch a trained agent: run the deterministic policy of any training script's checkpoint on chosen parameters.
+
+    python experiments/play.py runs/<run>/best.pt                                  # the env's default psi, 1 episode
+    python experiments/play.py runs/<run>/best.pt --params 0.7 0.13 --episodes 3 --seed 5
+    python experiments/play.py runs/<run>/best.pt --gif docs/agent.gif             # an animated GIF of the first episode
+    python experiments/play.py runs/<run>/best.pt --render human                   # a window (needs a display)
+
+The checkpoint (``best.pt`` or ``last.pt``) holds the arguments of the run that wrote it; they say which script
+built the agent (``exp_name``), for which env and with which settings. Each episode's return and the env's
+metrics are printed, one line per episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+
+import envs  # noqa: E402
+
+ENV_OF_ID = {env_id: name for name, env_id in envs.ENV_IDS.items()}
+METRICS = {
+    "walker": ("failure", "distance", "walking_steps", "pits_encountered", "pit_falls"),
+    "carracing": ("tiles_visited", "tiles_total", "collisions", "obstacles_encountered", "grass_ratio"),
+}
+
+
+def load_script(name: str):
+    """The training script that wrote a checkpoint, from its ``exp_name`` (the repo root or ``baselines/``)."""
+    for path in (ROOT / f"{name}.py", ROOT / "baselines" / f"{name}.py"):
+        if path.is_file():
+            spec = importlib.util.spec_from_file_location(path.stem, path)
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            return module
+    raise envs.UsageError(f"the checkpoint was written by {name}.py, which is not in {ROOT} or {ROOT / 'baselines'}")
+
+
+def load_agent(path: str):
+    """(agent, env name) from a checkpoint of any training script; clear errors for a bad or foreign file."""
+    if not os.path.isfile(path):
+        raise envs.UsageError(f"no checkpoint at {path}")
+    ckpt = envs.load_checkpoint(path)
+    if not isinstance(ckpt, dict) or "agent" not in ckpt or "args" not in ckpt:
+        raise envs.UsageError(f"{path} is not a checkpoint of a training script (it needs 'agent' and 'args')")
+    saved = ckpt["args"]
+    name = saved.get("env") or ENV_OF_ID.get(saved.get("env_id"))
+    if name not in envs.ENV_IDS:
+        raise envs.UsageError(f"{path}: unknown environment {saved.get('env_id')!r}")
+    module = load_script(saved.get("exp_name", ""))
+    fields = {k: v for k, v in saved.items() if k in module.Args.__dataclass_fields__}
+    if "env" in module.Args.__dataclass_fields__:
+        fields["env"] = name
+    args = module.Args(**fields)
+    env = gym.make(envs.ENV_IDS[name])
+    agent = module.make_agent(args, env.observation_space, env.action_space)
+    env.close()
+    try:
+        agent.load_state_dict(ckpt["agent"])
+    except RuntimeError as e:
+        raise envs.UsageError(f"{path}: the weights do not fit {type(agent).__name__}: {str(e).splitlines()[0]}") from None
+    return agent.eval(), name
+
+
+def play_human(agent, name: str, psi, seed: int, max_steps: int | None) -> dict:
+    """One episode in a window (render_mode "human"); returns the episode's record."""
+    act = envs.protocol.agent_policy(agent, name)
+    limit = {} if max_steps is None else {"max_episode_steps": max_steps}
+    env = gym.make(envs.ENV_IDS[name], render_mode="human", **limit)
+    obs, info = env.reset(seed=seed, options={"params": psi})
+    total, done, length = 0.0, False, 0
+    while not done:
+        batch = {k: v[None] for k, v in obs.items()}
+        obs, reward, terminated, truncated, info = env.step(
+            np.clip(act(batch)[0], env.action_space.low, env.action_space.high)
+        )
+        total, length, done = total + float(reward), length + 1, terminated or truncated
+    env.close()
+    return {"return": total, "length": length, "seed": seed, **{k: v for k, v in info.items() if k != "params"}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", help="best.pt or last.pt of any training script")
+    parser.add_argument("--params", type=float, nargs="+", default=None, help="psi (default: the env's default)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed+1, ...)")
+    parser.add_argument("--episodes", type=int, default=1, help="number of episodes")
+    parser.add_argument("--gif", default=None, help="write the first episode as an animated GIF here")
+    parser.add_argument("--render", choices=["none", "human"], default="none", help="human: show a window")
+    parser.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
+    cli = parser.parse_args(argv)
+    if cli.render != "human":
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # off-screen rendering for the GIF, no display needed
+    try:
+        if cli.episodes < 1:
+            raise envs.UsageError(f"--episodes must be >= 1, got {cli.episodes}")
+        if cli.max_episode_steps is not None and cli.max_episode_steps < 1:
+            raise envs.UsageError(f"--max-episode-steps must be >= 1, got {cli.max_episode_steps}")
+        if cli.render == "human" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise envs.UsageError("--render human needs a display (DISPLAY is not set); use --gif PATH instead")
+        agent, name = load_agent(cli.checkpoint)
+        space = envs.param_space(name)
+        try:
+            psi = space.default if cli.params is None else space.validate(cli.params, what="--params")
+        except ValueError as e:
+            raise envs.UsageError(str(e)) from None
+        pairs = [(psi, cli.seed + k) for k in range(cli.episodes)]
+        if cli.render == "human":
+            records = [play_human(agent, name, p, s, cli.max_episode_steps) for p, s in pairs]
+        else:
+            records = envs.evaluate_agent(agent, name, pairs, num_envs=1, asynchronous=False, max_steps=cli.max_episode_steps)
+        if cli.gif:
+            envs.record_gif(agent, name, pairs[0], cli.gif, max_steps=cli.max_episode_steps)
+    except envs.UsageError as e:
+        print(f"play.py: error: {e}", file=sys.stderr)
+        return 2
+    print(f"{name}, psi = ({', '.join(f'{n}={v:g}' for n, v in zip(space.names, psi))})")
+    for r in records:
+        metrics = ", ".join(f"{k} {r[k]:.3g}" if isinstance(r[k], float) else f"{k} {r[k]}" for k in METRICS[name] if k in r)
+        print(f"seed {r['seed']}: return {r['return']:.1f} in {r['length']} steps ({metrics})")
+    if len(records) > 1:
+        returns = np.array([r["return"] for r in records])
+        print(f"mean return {returns.mean():.1f} +- {returns.std():.1f} over {len(records)} episodes")
+    if cli.gif:
+        print(f"gif: {cli.gif}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
