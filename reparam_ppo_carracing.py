@@ -86,6 +86,8 @@ class Args:
     """the maximum norm for the gradient clipping"""
     target_kl: Optional[float] = None
     """the target KL divergence threshold"""
+    bf16: bool = False
+    """if toggled, the Nature CNN runs in bfloat16 (autocast; weights and optimizer state stay fp32; docs/performance.md)"""
 
     # Curriculum arguments (paper §4.2 "Curriculum Critic", table 3)
     curriculum_lr: float = 2e-4
@@ -147,8 +149,9 @@ class Agent(nn.Module):
     """Multi-input actor-critic (paper §4.1 and Appendix A): a Nature CNN on the image and a small MLP on psi,
     concatenated, then actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi."""
 
-    def __init__(self, obs_space, action_space):
+    def __init__(self, obs_space, action_space, bf16=False):
         super().__init__()
+        self.bf16 = bf16
         h, w, c = obs_space["image"].shape
         psi_dim, act_dim = obs_space["params"].shape[0], action_space.shape[0]
         self.cnn = nn.Sequential(
@@ -170,8 +173,11 @@ class Agent(nn.Module):
         self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
 
     def features(self, x, psi):
-        """x: uint8 images (N, 96, 96, 3), scaled to [0, 1] here so that the buffer stays uint8."""
-        return torch.cat([self.cnn(x.permute(0, 3, 1, 2).float() / 255.0), self.psi_mlp(psi)], 1)
+        """x: uint8 images (N, 96, 96, 3), scaled to [0, 1] here so that the buffer stays uint8. With bf16 the CNN
+        runs in bfloat16 (autocast: the CPU's matrix units), its 512 features are cast back to fp32."""
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            image = self.cnn(x.permute(0, 3, 1, 2).float() / 255.0)
+        return torch.cat([image.float(), self.psi_mlp(psi)], 1)
 
     def get_value(self, x, psi):
         return self.critic(self.features(x, psi))
@@ -191,7 +197,7 @@ class Agent(nn.Module):
 
 
 def make_agent(args, obs_space, action_space):
-    return Agent(obs_space, action_space)
+    return Agent(obs_space, action_space, bf16=args.bf16)
 
 
 # === the curriculum: Reparam (paper §4.2 "Curriculum Critic", Algorithm 1 lines 5-8) ===

@@ -45,6 +45,7 @@ def check_args(args, curriculum_checks: Callable[[Any, int], Iterable[tuple[str,
             args.num_minibatches,
         ),
         ("--max-episode-steps must be > 0", limit is None or limit > 0, limit),
+        ("--bf16 is for the Nature CNN (--env carracing)", not getattr(args, "bf16", False) or args.env == "carracing", True),
         (f"--eval-episodes must be <= {n_eval}", args.eval_episodes <= n_eval, args.eval_episodes),
         (f"--test-episodes must be <= {n_test}", args.test_episodes <= n_test, args.test_episodes),
     ]

@@ -312,6 +312,7 @@ def test_bad_env_on_the_command_line_names_the_options(tmp_path):
         ("frontier", "walker", {"curriculum_lr_ratio": (1.0, 2.0)}, "--curriculum-lr-ratio needs 3"),
         ("reverse", "walker", {"init_bound": (2.9, 0.5, 0.0)}, "rho=0.5 is outside the curriculum range [0, 0.2]"),
         ("reverse", "carracing", {"beta": -1.0}, "--beta must be >= 0"),
+        ("vanilla", "walker", {"bf16": True}, "--bf16 is for the Nature CNN (--env carracing), got True"),
     ],
 )
 def test_bad_curriculum_arguments_are_one_clear_line(bl, name, env, bad, needle):

@@ -65,7 +65,7 @@ def test_curriculum_defaults_are_the_papers(rc):
         (["--beta", "0.0", *FAST_CNN], "reparam"),
         # the user's command on the default AsyncVectorEnv (the only CarRacing training run of the suite with it)
         (["--beta", "1.0", "--update-epochs", "1", "--num-minibatches", "2", "--torch-threads", "1"], "reparam-m"),
-        (["--bidirectional", *FAST_CNN], "reparam-a"),
+        (["--bidirectional", "--bf16", *FAST_CNN], "reparam-a"),  # and the bfloat16 CNN
     ],
 )
 def test_smoke(tmp_path, extra, method):
@@ -111,3 +111,36 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
 def test_bad_cli_input_is_one_clear_line(tmp_path, bad, needle):
     out = run_script(SCRIPT, [*SMOKE, *bad], tmp_path, "bad", check=False)
     assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and needle in out.stderr
+
+
+def test_bf16_cnn_agrees_with_fp32_on_a_fixed_batch(rc):
+    """--bf16 runs the Nature CNN under bfloat16 autocast: same loss to ~1e-5, gradients within bf16's precision."""
+    env = envs.CarRacingObstacles()
+    obs, _ = env.reset(seed=0, options={"params": (0.5, 0.1)})
+    rng, images, psis = np.random.default_rng(0), [], []
+    for t in range(63 * 3):  # 63 real frames (a minibatch), every third of a random drive
+        obs, *_ = env.step(rng.uniform([-1, 0, 0], [1, 1, 1]).astype(np.float32))
+        if t % 3 == 0:
+            images.append(obs["image"])
+            psis.append(obs["params"])
+    x, psi = torch.as_tensor(np.stack(images)), torch.as_tensor(np.stack(psis))
+    actions = torch.as_tensor(rng.uniform(-1, 1, (63, 3)), dtype=torch.float32)
+    returns = torch.as_tensor(rng.normal(0, 10, 63), dtype=torch.float32)
+    torch.manual_seed(0)
+    fp32 = rc.Agent(env.observation_space, env.action_space)
+    bf16 = rc.Agent(env.observation_space, env.action_space, bf16=True)
+    bf16.load_state_dict(fp32.state_dict())
+
+    def loss_and_grads(agent):
+        _, logprob, _, value = agent.get_action_and_value(x, psi, actions)
+        loss = -(logprob * (returns - returns.mean())).mean() + ((value.view(-1) - returns) ** 2).mean()
+        loss.backward()
+        return loss.item(), [p.grad.flatten() for p in agent.parameters()]
+
+    (l32, g32), (l16, g16) = loss_and_grads(fp32), loss_and_grads(bf16)
+    assert bf16.cnn[0].weight.dtype == torch.float32  # autocast: the weights stay fp32
+    assert abs(l16 - l32) <= 1e-4 * abs(l32)  # measured: 7e-6 relative
+    cos = [torch.nn.functional.cosine_similarity(a, b, dim=0).item() for a, b in zip(g16, g32) if b.norm() > 0]
+    assert min(cos) > 0.98  # measured: the conv layers' gradients within ~10% (cosine >= 0.995), the heads within 0.5%
+    assert torch.nn.functional.cosine_similarity(torch.cat(g16), torch.cat(g32), dim=0) > 0.999
+    env.close()
