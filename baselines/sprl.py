@@ -540,7 +540,7 @@ def main(args):
     next_done = torch.zeros(args.num_envs).to(device)
     timer = envs.PhaseTimer(["env", "inference", "update", "curriculum", "eval"])
     start_time, start_step, last_print, train_time_before = time.time(), global_step, 0.0, progress["train_time"]
-    stop_requested = envs.stop_on_ctrl_c()
+    stop_requested = envs.stop_on_signals()  # Ctrl-C or SIGTERM: finish the update, write last.pt, stop
     run_log = {"progress": progress, "run_dir": run_dir, "writer": writer, "args": args}  # for evaluation and the test
 
     for iteration in range(start_iteration, args.num_iterations + 1):
@@ -687,13 +687,13 @@ def main(args):
             envs.save_checkpoint(os.path.join(run_dir, "last.pt"), args=args, **models, **loop, episode_x0=episode_x0)
         if stop_requested and not is_last:
             print(f"stopped at step {global_step}; continue with --resume {os.path.join(run_dir, 'last.pt')}", file=sys.stderr)
-            raise SystemExit(130)
+            raise SystemExit(128 + stop_requested[0])
         if time.time() - last_print > 10 or is_last:
             last_print = time.time()
             eta = (args.num_iterations - iteration) * elapsed / max(iteration - start_iteration + 1, 1)
             envs.print_progress(global_step, args.total_timesteps, sps, progress, curriculum.describe(), eta)
     vec.close()
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on, Ctrl-C stops at once
+    envs.default_signals()
 
     # final test of best.pt on E_test (paper §5), results.json
     extra = {"timers_s": timer.totals}

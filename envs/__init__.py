@@ -8,7 +8,7 @@ every training script shares (argument checks, evaluation runs, checkpoints).
 
 The protocol (``envs.protocol``): ``eval_set``/``test_set`` (fixed E_eval/E_test), ``evaluate``, ``iqm``,
 ``aggregate``, ``write_results``/``read_results``; ``evaluate_agent`` and ``record_gif`` for a script's agent.
-Training machinery: ``envs.training`` (``check_args``, ``stop_on_ctrl_c``, ``PhaseTimer``) and the checkpoints of
+Training machinery: ``envs.training`` (``check_args``, ``stop_on_signals``, ``PhaseTimer``) and the checkpoints of
 ``envs.replay`` (``save_checkpoint``/``restore_checkpoint``).
 """
 
@@ -41,7 +41,7 @@ from envs.replay import (
     save_atomic,
     save_checkpoint,
 )
-from envs.training import PhaseTimer, UsageError, check_args, open_run, print_progress, stop_on_ctrl_c
+from envs.training import PhaseTimer, UsageError, check_args, default_signals, open_run, print_progress, stop_on_signals
 from envs.walker import BipedalWalkerTerrain
 
 OBS_KEYS = {"carracing": "image", "walker": "state"}  # the observation x beside psi = obs["params"]
@@ -57,4 +57,5 @@ __all__ += ["ResultsError", "aggregate", "eval_set", "evaluate", "git_commit", "
 __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agent", "evaluate_during_training"]
 __all__ += ["record_gif", "final_test", "resume_args"]
 __all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint"]
-__all__ += ["PhaseTimer", "UsageError", "check_args", "open_run", "print_progress", "stop_on_ctrl_c"]
+__all__ += ["PhaseTimer", "UsageError", "check_args", "default_signals", "open_run", "print_progress"]
+__all__ += ["stop_on_signals"]

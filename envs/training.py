@@ -1,4 +1,4 @@
-"""What every training script shares and is not the algorithm: argument checks, Ctrl-C handling, phase timers.
+"""What every training script shares and is not the algorithm: argument checks, Ctrl-C/SIGTERM handling, phase timers.
 
 The evaluation runs (``evaluate_agent``, ``record_gif``) live beside ``evaluate`` in ``envs.protocol``, the
 checkpoint I/O (``save_checkpoint``, ``restore_checkpoint``) beside the episode replay in ``envs.replay``.
@@ -58,19 +58,30 @@ def check_args(args, curriculum_checks: Callable[[Any, int], Iterable[tuple[str,
             raise UsageError(f"{message.replace('_', '-')}, got {value}")
 
 
-def stop_on_ctrl_c() -> list:
-    """First Ctrl-C: the loop finishes its update, writes last.pt and stops (the list is non-empty then).
-    A second one stops at once."""
+def stop_on_signals() -> list:
+    """The first Ctrl-C (SIGINT) or SIGTERM (``kill``, a cluster's pre-emption notice): the loop finishes its update,
+    writes last.pt and exits with 128 + the signal's number (the list holds it). A second Ctrl-C stops at once."""
     requested: list = []
 
     def handler(signum, frame):
-        if requested:
+        if requested and signum == signal.SIGINT:
             raise KeyboardInterrupt
+        if not requested:
+            name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+            print(
+                f"\n{name}: finishing this update to write last.pt (Ctrl-C again stops at once)", file=sys.stderr, flush=True
+            )
         requested.append(signum)
-        print("\nCtrl-C: finishing this update to write last.pt (press again to stop at once)", file=sys.stderr, flush=True)
 
     signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
     return requested
+
+
+def default_signals() -> None:
+    """From here on (the final test), Ctrl-C and SIGTERM stop at once."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 class PhaseTimer:

@@ -277,3 +277,23 @@ def test_nan_guard_names_what_exists_and_flushes_tensorboard(tmp_path, first_bad
     events = EventAccumulator(str(tmp_path / "run"))
     events.Reload()
     assert events.Scalars("charts/episodic_return")  # written before the error and flushed at exit
+
+
+def test_sigterm_writes_last_pt_exits_143_and_resumes_exactly(tmp_path):
+    """A cluster's pre-emption notice (SIGTERM): finish the update, write last.pt, exit 128 + 15; the resumed run
+    ends as an uninterrupted one."""
+    args = [*SMOKE, "--total-timesteps", "3000", "--checkpoint-freq", "100"]
+    run(args, tmp_path, "whole")
+    cmd = [sys.executable, str(SCRIPT), *args, "--runs-dir", str(tmp_path), "--run-name", "run"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().startswith("step 1000/3000")  # the progress line after the first update
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 143, stderr
+    assert "SIGTERM: finishing this update" in stderr and "Traceback" not in stderr
+    last = tmp_path / "run" / "last.pt"
+    assert last.exists() and not (tmp_path / "run" / "results.json").exists()
+    run(["--resume", str(last)], tmp_path, "ignored")
+    whole, resumed = (envs.read_results(tmp_path / name / "results.json") for name in ("whole", "run"))
+    assert resumed["curriculum_curve"] == whole["curriculum_curve"] and resumed["eval_curve"] == whole["eval_curve"]
+    assert resumed["test_episodes"] == whole["test_episodes"]
