@@ -14,6 +14,9 @@ Every run has its own deterministic directory ``<runs-dir>/<env>__<method>__<see
   --total-timesteps N`` (the script then uses the arguments saved in its checkpoint);
 * any other run starts from scratch.
 
+``--status`` prints the state of every run of the grid (done, running, resumable, failed, not started) from the
+run directories, with the last step each log reached.
+
 With ``--results DIR`` (the committed results, e.g. ``results/walker``) a run whose ``DIR/<run>/results.json``
 exists is skipped as well, and every run that finishes has its ``results.json`` copied there: on a fresh clone
 the sweep redoes nothing that is committed, and what it finishes is ready to commit.
@@ -29,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -290,6 +294,44 @@ def skip_note(run: Run, total: int, results_dir: Path | None) -> str:
     return "" if done == total else f"results.json has --total-timesteps {done}, not {total}"
 
 
+STEP_LINE = re.compile(r"^step (\d+)/(\d+) ")
+RUNNING_WITHIN_S = 120  # a run whose log was written this recently counts as running
+
+
+def run_status(run_dir: Path, results_dir: Path | None, now: float) -> tuple[str, str]:
+    """(status, progress) of one run from its directory: done, running, resumable (a last.pt to resume), failed
+    (its log ends in an error) or not started."""
+    if finished_results(run_dir, results_dir) is not None:
+        return "done", ""
+    log = run_dir / LOG_NAME
+    lines = log_tail(log, 200)
+    steps = [m.groups() for m in map(STEP_LINE.match, lines) if m]
+    progress = f"step {steps[-1][0]}/{steps[-1][1]}" if steps else ""
+    if log.exists() and now - log.stat().st_mtime < RUNNING_WITHIN_S:
+        return "running", progress
+    if lines and any(w in lines[-1] for w in ("error", "Error", "Traceback", "Killed")):
+        return "failed", lines[-1][:100]
+    if (run_dir / "last.pt").exists():
+        return "resumable", progress
+    return ("failed", "no last.pt, no results.json") if run_dir.exists() else ("not started", "")
+
+
+def print_status(runs_dir: Path, results_dir: Path | None, planned: list[Run]) -> None:
+    """The table of ``--status``: every planned run, and any other run directory found under runs_dir."""
+    names = [r.name for r in planned]
+    for d in (runs_dir, results_dir):
+        if d is not None and d.is_dir():
+            names += sorted(p.name for p in d.iterdir() if p.is_dir() and p.name.count("__") == 2 and p.name not in names)
+    now, counts = time.time(), {}
+    width = max([len("run"), *map(len, names)])
+    print(f"{'run':<{width}}  {'status':<11}  progress")
+    for name in names:
+        status, progress = run_status(runs_dir / name, results_dir, now)
+        counts[status] = counts.get(status, 0) + 1
+        print(f"{name:<{width}}  {status:<11}  {progress}")
+    print("total: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+
+
 def parse_args(argv: list[str]):
     if "--" in argv:
         i = argv.index("--")
@@ -313,6 +355,9 @@ def parse_args(argv: list[str]):
         help="committed results (e.g. results/walker): skip the runs there, copy finished ones there",
     )
     parser.add_argument("--dry-run", action="store_true", help="print the commands and exit")
+    parser.add_argument(
+        "--status", action="store_true", help="print each run's state (done, running, resumable, failed, not started) and exit"
+    )
     args = parser.parse_args(argv)
     try:
         envs, methods, seeds = parse_envs(args.env), parse_methods(args.methods), parse_seeds(args.seeds)
@@ -338,6 +383,9 @@ def main(argv: list[str] | None = None) -> int:
         if r.action == "skip":
             r.status, r.note = "skipped", skip_note(r, args.total_timesteps, results_dir) or "results.json exists"
     print(f"sweep: {len(runs)} runs ({len(todo)} to run, {len(runs) - len(todo)} done) in {runs_dir}, {args.workers} workers")
+    if args.status:
+        print_status(runs_dir, results_dir, runs)
+        return 0
     if args.dry_run:
         print(f"# commands (run from {ROOT}):")
         for r in runs:

@@ -330,3 +330,34 @@ def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
         assert play.main(argv) == 2
         err = capsys.readouterr().err
         assert needle in err and err.count("\n") == 1, (argv, err)
+
+
+def test_sweep_status_reads_the_run_directories(tmp_path, capsys):
+    import os
+
+    runs = tmp_path / "runs"
+    write_run(runs, "reparam", 1, 0.0, 60.0)  # done
+    old = 1e9  # an old log: not running
+    for name, lines, last_pt in (
+        ("walker__reparam__2", ["step 5000/1000000 | SPS 900 | ..."], True),  # killed: resumable
+        ("walker__reparam__3", ["step 3000/1000000 | ...", "reparam_ppo_walker.py: error: non-finite loss"], True),
+        ("walker__reparam__4", ["step 7000/1000000 | SPS 800 | ..."], False),  # running: a fresh log
+    ):
+        (runs / name).mkdir(parents=True)
+        (runs / name / "train.log").write_text("\n".join(lines) + "\n")
+        if last_pt:
+            (runs / name / "last.pt").write_bytes(b"x")
+        if name != "walker__reparam__4":
+            os.utime(runs / name / "train.log", (old, old))
+    argv = ["--env", "walker", "--methods", "reparam", "--seeds", "1-5", "--runs-dir", str(runs), "--status"]
+    assert sweep.main(argv) == 0
+    rows = {
+        line.split()[0]: line.split(None, 2)[1:]
+        for line in capsys.readouterr().out.splitlines()
+        if line.startswith("walker__")
+    }
+    assert rows["walker__reparam__1"] == ["done"]
+    assert rows["walker__reparam__2"] == ["resumable", "step 5000/1000000"]
+    assert rows["walker__reparam__3"][0] == "failed" and "non-finite loss" in rows["walker__reparam__3"][1]
+    assert rows["walker__reparam__4"] == ["running", "step 7000/1000000"]
+    assert rows["walker__reparam__5"][0] == "not" and rows["walker__reparam__5"][1].strip() == "started"
