@@ -376,8 +376,8 @@ class Curriculum:
         psi = np.clip(self.psi_min + np.clip(c, 0, 1) * (self.psi_max - self.psi_min), self.psi_min, self.psi_max)
         for row in psi:  # the importance ratio needs the density each episode was drawn from
             self.drawn_by.setdefault(row.astype(np.float32).tobytes(), []).append((self.mu.copy(), self.log_std.copy()))
-        for key in list(self.drawn_by)[: -self.max_episodes]:  # draws never started (the queue was redrawn) go
-            del self.drawn_by[key]
+        while len(self.drawn_by) > self.max_episodes:  # the oldest draws never started (the queue was redrawn)
+            del self.drawn_by[next(iter(self.drawn_by))]
         return psi
 
     def record_episode(self, psi, episodic_return, discounted_return, x0):
@@ -410,7 +410,8 @@ class Curriculum:
         if self.n_updates >= self.alpha_offset:
             self.alpha = min(self.zeta * max(float(returns.mean()), 0.0) / max(self.kl_to_target(), 1e-10), 1e5)
         c = f64(self.normalise(psi))
-        logp_b = torch.stack([box_log_prob(c[i], f64(e[3][0]), f64(e[3][1])) for i, e in enumerate(self.episodes)])
+        mu_b, log_std_b = (f64(np.stack([e[3][j] for e in self.episodes])) for j in (0, 1))  # one row per episode
+        logp_b = box_log_prob(c, mu_b, log_std_b)
         old, target = (f64(self.mu), f64(self.log_std)), tuple(map(f64, self.target))
         mu, log_std, kl, gain = sprl_step(*old, c, v, logp_b, self.alpha, target, self.eps, self.std_lower_bound)
         self.mu, self.log_std = mu.numpy().copy(), log_std.numpy().copy()

@@ -302,26 +302,38 @@ def evaluate_agent(agent, name: str, pairs, *, device="cpu", **kwargs) -> list[d
     return evaluate(agent_policy(agent, name, device), name, pairs, **kwargs)
 
 
+def play_episode(agent, name: str, pair, *, device="cpu", max_steps: int | None = None, render_mode: str | None = None):
+    """One deterministic episode of the agent on ``pair = (psi, seed)`` in a single env. Returns ``(record, frames,
+    fps)``: the record (return, length, seed and the env's last info but psi), every frame with
+    ``render_mode="rgb_array"`` (else none) and the env's render rate."""
+    limit = {} if max_steps is None else {"max_episode_steps": max_steps}
+    env = gym.make(_env_id(name), render_mode=render_mode, **limit)
+    act, (psi, seed) = agent_policy(agent, name, device), pair
+    obs, info = env.reset(seed=int(seed), options={"params": psi})
+    keep_frames = render_mode == "rgb_array"
+    frames, total, length, done = [env.render()] if keep_frames else [], 0.0, 0, False
+    low, high = env.action_space.low, env.action_space.high
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(np.clip(act({k: v[None] for k, v in obs.items()})[0], low, high))
+        total, length, done = total + float(reward), length + 1, terminated or truncated
+        if keep_frames:
+            frames.append(env.render())
+    fps = env.metadata["render_fps"]
+    env.close()
+    record = {"return": total, "length": length, "seed": int(seed), **{k: v for k, v in info.items() if k != "params"}}
+    return record, frames, fps
+
+
 def record_gif(agent, name: str, pair, path, *, device="cpu", max_steps: int | None = None, max_frames: int = 300):
     """One deterministic episode of the agent on ``pair = (psi, seed)``, rendered to an animated GIF (every k-th
     frame, at most ``max_frames``)."""
     from PIL import Image  # only needed here
 
-    env = gym.make(_env_id(name), render_mode="rgb_array", **({} if max_steps is None else {"max_episode_steps": max_steps}))
-    act, (psi, seed) = agent_policy(agent, name, device), pair
-    obs, _ = env.reset(seed=int(seed), options={"params": psi})
-    frames, done = [env.render()], False
-    while not done:
-        batch = {k: v[None] for k, v in obs.items()}
-        obs, _, terminated, truncated, _ = env.step(np.clip(act(batch)[0], env.action_space.low, env.action_space.high))
-        frames.append(env.render())
-        done = terminated or truncated
-    env.close()
+    _, frames, fps = play_episode(agent, name, pair, device=device, max_steps=max_steps, render_mode="rgb_array")
     every = -(-len(frames) // max_frames)
     images = [Image.fromarray(f) for f in frames[::every]]
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    duration = int(1000 * every / env.metadata["render_fps"])
-    images[0].save(path, save_all=True, append_images=images[1:], duration=duration, loop=0)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 * every / fps), loop=0)
 
 
 def evaluate_during_training(agent, name: str, pairs, *, step: int, progress: dict, run_dir, writer, args, **kwargs):

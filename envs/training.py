@@ -7,6 +7,8 @@ checkpoint I/O (``save_checkpoint``, ``restore_checkpoint``) beside the episode 
 from __future__ import annotations
 
 import atexit
+import dataclasses
+import os
 import signal
 import sys
 import time
@@ -106,10 +108,7 @@ class PhaseTimer:
 def open_run(args, method: str, resumed: bool):
     """The run directory ``runs_dir/run_name`` (default name ``{env}__{method}__{seed}__{timestamp}``) and its
     TensorBoard writer, closed (flushed) at every exit, an error's included; a new run logs its arguments."""
-    import dataclasses
-    import os
-
-    from torch.utils.tensorboard import SummaryWriter
+    from torch.utils.tensorboard import SummaryWriter  # lazily: the environments themselves do not need torch
 
     if args.run_name is None:
         args.run_name = f"{args.env}__{method}__{args.seed}__{int(time.time())}"

@@ -70,23 +70,6 @@ def load_agent(path: str):
     return agent.eval(), name
 
 
-def play_human(agent, name: str, psi, seed: int, max_steps: int | None) -> dict:
-    """One episode in a window (render_mode "human"); returns the episode's record."""
-    act = envs.protocol.agent_policy(agent, name)
-    limit = {} if max_steps is None else {"max_episode_steps": max_steps}
-    env = gym.make(envs.ENV_IDS[name], render_mode="human", **limit)
-    obs, info = env.reset(seed=seed, options={"params": psi})
-    total, done, length = 0.0, False, 0
-    while not done:
-        batch = {k: v[None] for k, v in obs.items()}
-        obs, reward, terminated, truncated, info = env.step(
-            np.clip(act(batch)[0], env.action_space.low, env.action_space.high)
-        )
-        total, length, done = total + float(reward), length + 1, terminated or truncated
-    env.close()
-    return {"return": total, "length": length, "seed": seed, **{k: v for k, v in info.items() if k != "params"}}
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", help="best.pt or last.pt of any training script")
@@ -114,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
             raise envs.UsageError(str(e)) from None
         pairs = [(psi, cli.seed + k) for k in range(cli.episodes)]
         if cli.render == "human":
-            records = [play_human(agent, name, p, s, cli.max_episode_steps) for p, s in pairs]
+            show = {"render_mode": "human", "max_steps": cli.max_episode_steps}
+            records = [envs.protocol.play_episode(agent, name, pair, **show)[0] for pair in pairs]
         else:
             records = envs.evaluate_agent(agent, name, pairs, num_envs=1, asynchronous=False, max_steps=cli.max_episode_steps)
         if cli.gif:
