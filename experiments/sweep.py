@@ -169,7 +169,10 @@ def plan(
                     action, cmd = "skip", []
                 elif (run_dir / "last.pt").exists():
                     # The script continues with the arguments saved in the checkpoint; only the step count is taken.
-                    action, cmd = "resume", [*base, "--resume", str(run_dir / "last.pt"), "--total-timesteps", str(total)]
+                    # A baseline serves both envs, so its required --env is given again (the checkpoint's must match).
+                    env_flag = ["--env", env] if "--env" in flags else []
+                    cmd = [*base, *env_flag, "--resume", str(run_dir / "last.pt"), "--total-timesteps", str(total)]
+                    action = "resume"
                 else:
                     action = "start"
                     cmd = [*base, *flags, "--seed", str(seed), "--total-timesteps", str(total)]

@@ -180,30 +180,35 @@ def sweep_env(monkeypatch):
 
 
 def test_sweep_runs_skips_and_resumes(tmp_path, capsys, sweep_env):
-    grid = ["--env", "walker", "--methods", "reparam,reparam-m", "--seeds", "1-2", "--workers", "2"]
+    grid = ["--env", "walker", "--methods", "vanilla,reparam-m", "--seeds", "1-2", "--workers", "2"]
     base = [*grid, "--runs-dir", str(tmp_path)]
     assert sweep.main([*base, *TINY]) == 0
     out = capsys.readouterr().out
-    for method in ("reparam", "reparam-m"):
+    for method in ("vanilla", "reparam-m"):
         for seed in (1, 2):
             run = tmp_path / f"walker__{method}__{seed}"
             results = envs.read_results(run / "results.json")
             assert results["method"] == method and results["seed"] == seed
             assert results["args"]["eval_episodes"] == 1  # the flags after `--` reached the script
-            assert results["args"]["beta"] == (1.0 if method == "reparam-m" else 0.0)  # and the method's own flags
+            if method == "reparam-m":
+                assert results["args"]["beta"] == 1.0  # and the method's own flags
             assert "test on 1 E_test episodes" in (run / "train.log").read_text()
     assert out.count(": done") == 4
 
-    # a second call skips everything; a run killed after its checkpoint (last.pt, no results.json) is resumed
-    (tmp_path / "walker__reparam-m__2" / "results.json").unlink()
+    # a second call skips everything; runs killed after their checkpoint (last.pt, no results.json) are resumed,
+    # a baseline (which serves both envs) with its --env given again
+    for name in ("walker__reparam-m__2", "walker__vanilla__1"):
+        (tmp_path / name / "results.json").unlink()
     assert sweep.main([*base, "--dry-run", *TINY]) == 0
     dry = capsys.readouterr().out
-    assert "3 done" in dry and f"--resume {tmp_path / 'walker__reparam-m__2' / 'last.pt'} --total-timesteps 1000" in dry
+    assert "2 done" in dry and f"--resume {tmp_path / 'walker__reparam-m__2' / 'last.pt'} --total-timesteps 1000" in dry
+    assert f"vanilla.py --env walker --resume {tmp_path / 'walker__vanilla__1' / 'last.pt'}" in dry
     assert sweep.main([*base, *TINY]) == 0
     out = capsys.readouterr().out
-    assert "walker__reparam-m__2: resumed" in out and "total: 3 skipped, 1 resumed" in out
-    assert "resumed" in (tmp_path / "walker__reparam-m__2" / "train.log").read_text()
-    assert (tmp_path / "walker__reparam-m__2" / "results.json").exists()
+    assert "total: 2 resumed, 2 skipped" in out
+    for name in ("walker__reparam-m__2", "walker__vanilla__1"):
+        assert f"{name}: resumed" in out and "resumed" in (tmp_path / name / "train.log").read_text()
+        assert (tmp_path / name / "results.json").exists()
 
 
 def test_sweep_with_committed_results_redoes_nothing_on_a_fresh_machine(tmp_path, capsys, sweep_env):
