@@ -120,8 +120,9 @@ class Args:
 # === shared block 1: identical in every training script (tests/test_consistency.py) ===
 def make_env(env_id, max_episode_steps, gamma):
     def thunk():
-        if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is the trainer's to handle
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C and SIGTERM (which
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # Slurm sends to every process) are the trainer's to handle
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         env = gym.make(env_id, **({} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}))
         env = envs.DiscountedReturn(gym.wrappers.RecordEpisodeStatistics(env), gamma)
         return envs.EpisodeReplay(env)  # records (seed, psi, actions): a resumed run continues exactly

@@ -147,8 +147,9 @@ def _env_info(infos: dict, i: int) -> dict:
 
 
 def _make_env(env_id: str, kwargs: dict) -> gym.Env:
-    if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is the caller's to handle
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C and SIGTERM (which Slurm
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # sends to every process) are the caller's to handle
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
     return gym.make(env_id, **kwargs)
 
 
