@@ -15,7 +15,14 @@ Every run has its own deterministic directory ``<runs-dir>/<env>__<method>__<see
 * any other run starts from scratch.
 
 ``--status`` prints the state of every run of the grid (done, running, resumable, failed, not started) from the
-run directories, with the last step each log reached.
+run directories, with the last step each log reached (and each run's Slurm state, where Slurm is there).
+
+``--launcher slurm`` submits the same runs to Slurm instead: one ``sbatch`` job array per env (the envs need
+different resources: walker 1 CPU, CarRacing 2), one array task per run, each running the per-run logic above
+at the time it starts (``sweep.py --task <run>``). A pre-empted or requeued task continues from its ``last.pt``;
+one that reaches its time limit is warned 5 minutes before (SIGUSR1), stops cleanly and requeues itself.
+Submitting again submits only the runs that are neither finished nor queued. ``--dry-run`` prints the batch
+scripts. The task's output is ``slurm.log`` in its run directory, beside the script's ``train.log``.
 
 With ``--results DIR`` (the committed results, e.g. ``results/walker``) a run whose ``DIR/<run>/results.json``
 exists is skipped as well, and every run that finishes has its ``results.json`` copied there: on a fresh clone
@@ -65,6 +72,13 @@ ENVS = ("walker", "carracing")
 DEFAULT_TOTAL_TIMESTEPS = 1_000_000  # the scripts' default (paper: 1M steps)
 LOG_NAME = "train.log"
 TAIL_LINES = 20
+# Slurm resources per run, with room to spare (docs/design.md); --cpus/--mem/--time override them.
+SLURM_RESOURCES = {
+    "walker": {"cpus": 1, "mem": "2G", "time": "2:00:00"},
+    "carracing": {"cpus": 2, "mem": "4G", "time": "6:00:00"},
+}
+SLURM_WARNING_S = 300  # SIGUSR1 this long before the time limit: the script stops cleanly and the task requeues itself
+SLURM_JOBS = "jobs.json"  # <runs-dir>/slurm/jobs.json: the runs of every array submitted, by array job id
 # Set by the sweep itself; after `--` they would contradict the run directory or the resume logic.
 RESERVED_FLAGS = ("--seed", "--runs-dir", "--run-name", "--resume", "--total-timesteps", "--env")
 
@@ -247,6 +261,15 @@ class Sweep:
             run.tail = log_tail(log_path)
         return run
 
+    def forward(self, signum: int) -> None:
+        """Start nothing new; pass ``signum`` on to the running scripts (SIGTERM: finish the update, write last.pt)."""
+        with self.lock:
+            self.stopping.set()
+            procs = list(self.procs)
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signum)
+
     def stop(self) -> None:
         """Start nothing new; interrupt the running scripts (SIGINT: they exit cleanly, last.pt stays), then kill."""
         with self.lock:
@@ -325,14 +348,143 @@ def print_status(runs_dir: Path, results_dir: Path | None, planned: list[Run]) -
     for d in (runs_dir, results_dir):
         if d is not None and d.is_dir():
             names += sorted(p.name for p in d.iterdir() if p.is_dir() and p.name.count("__") == 2 and p.name not in names)
-    now, counts = time.time(), {}
+    now, counts, queued = time.time(), {}, slurm_active(runs_dir)
     width = max([len("run"), *map(len, names)])
     print(f"{'run':<{width}}  {'status':<11}  progress")
     for name in names:
         status, progress = run_status(runs_dir / name, results_dir, now)
+        if name in queued:
+            status = "queued" if queued[name] == "PENDING" and status != "running" else status
+            progress = f"{progress} (Slurm: {queued[name]})".strip()
         counts[status] = counts.get(status, 0) + 1
         print(f"{name:<{width}}  {status:<11}  {progress}")
     print("total: " + ", ".join(f"{n} {s}" for s, n in counts.items()))
+
+
+# -- Slurm ------------------------------------------------------------------------------------------------------
+def parse_run_name(name: str) -> tuple[str, str, int]:
+    """``walker__reparam-m__2`` -> ("walker", "reparam-m", 2)."""
+    parts = name.split("__")
+    if len(parts) != 3 or parts[0] not in ENVS or parts[1] not in METHODS or not parts[2].isdigit():
+        raise UsageError(f"--task: {name!r} is not a run of the grid (<env>__<method>__<seed>)")
+    return parts[0], parts[1], int(parts[2])
+
+
+def run_task(name: str, runs_dir: Path, results_dir: Path | None, total: int, extra: list[str]) -> int:
+    """One array task: the run's own skip / resume / start decision, made now, then the run. SIGTERM (pre-emption,
+    scancel, requeue) reaches the script, which writes last.pt; SIGUSR1 (the time limit is near) does the same,
+    and the task then requeues itself, so that it continues from last.pt."""
+    env, method, seed = parse_run_name(name)
+    (run,) = plan([env], [method], [seed], runs_dir, total, extra, results_dir)
+    restarts = os.environ.get("SLURM_RESTART_COUNT", "0")
+    print(f"# task {name}: {run.action} (Slurm job {os.environ.get('SLURM_JOB_ID', '-')}, restarts {restarts})", flush=True)
+    if run.action == "skip":
+        if results_dir is not None and not (results_dir / name / "results.json").exists():
+            copy_atomic(run.run_dir / "results.json", results_dir / name / "results.json")
+        return 0
+    sweep, near_limit = Sweep(results_dir), []
+
+    def on_signal(signum, frame):
+        print(f"# task {name}: {signal.Signals(signum).name}, stopping the script", flush=True)
+        near_limit.append(signum == signal.SIGUSR1)
+        sweep.forward(signal.SIGTERM)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGUSR1, on_signal)
+    sweep.execute(run)
+    print(f"# task {name}: {run.status} {format_wall(run.wall_s)} {run.note}".rstrip(), flush=True)
+    if run.tail:
+        print("\n".join(run.tail), flush=True)
+    if run.status in ("done", "resumed"):
+        return 0
+    if any(near_limit) and (run.run_dir / "last.pt").exists():
+        job = os.environ.get("SLURM_JOB_ID")
+        print(f"# task {name}: time limit near, requeueing job {job} to continue from last.pt", flush=True)
+        subprocess.run(["scontrol", "requeue", str(job)], check=False)
+    return 1
+
+
+def slurm_script(env: str, names: list[str], args, extra: list[str], runs_dir: Path, results_dir: Path | None) -> str:
+    """The batch script of one env's job array: task i runs ``names[i]`` through ``sweep.py --task``."""
+    res = SLURM_RESOURCES[env]
+    log_dir = runs_dir / "slurm"
+    q = shlex.quote
+    options = [
+        f"--job-name=reparam-{env}",
+        f"--array=0-{len(names) - 1}",
+        f"--cpus-per-task={args.cpus or res['cpus']}",
+        f"--mem={args.mem or res['mem']}",
+        f"--time={args.time or res['time']}",
+        "--requeue",
+        "--open-mode=append",
+        f"--signal=B:USR1@{SLURM_WARNING_S}",
+        f"--output={log_dir}/%x-%A_%a.out",  # what the batch shell prints before it becomes the task
+    ]
+    options += [f"--partition={args.partition}"] * bool(args.partition) + [f"--account={args.account}"] * bool(args.account)
+    if "--cuda" in extra:
+        options.append("--gres=gpu:1")
+    options += args.sbatch_arg
+    task = [sys.executable, str(ROOT / "experiments" / "sweep.py"), "--task", "$run", "--runs-dir", str(runs_dir)]
+    task += ["--total-timesteps", str(args.total_timesteps)]
+    task += ["--results", str(results_dir)] if results_dir is not None else []
+    task += ["--", *extra] if extra else []
+    command = " ".join('"$run"' if a == "$run" else q(a) for a in task)
+    lines = ["#!/bin/bash", "# experiments/sweep.py --launcher slurm: one array task per run of the grid"]
+    lines += [f"#SBATCH {o}" for o in options]
+    lines += [
+        f"runs=({' '.join(names)})",
+        'run="${runs[$SLURM_ARRAY_TASK_ID]}"',
+        f'mkdir -p {q(str(runs_dir))}/"$run"',
+        f"cd {q(str(ROOT))}",
+        f'exec {command} >>{q(str(runs_dir))}/"$run"/slurm.log 2>&1',
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def slurm_active(runs_dir: Path) -> dict[str, str]:
+    """Run name -> Slurm state (PENDING, RUNNING, ...) of the tasks this sweep submitted that Slurm still lists."""
+    try:
+        jobs = json.loads((runs_dir / "slurm" / SLURM_JOBS).read_text())
+        out = subprocess.run(["squeue", "-h", "-r", "-o", "%F %K %T"], capture_output=True, text=True, timeout=30)
+    except (OSError, ValueError, subprocess.SubprocessError):
+        return {}
+    active = {}
+    for line in out.stdout.splitlines():
+        job, task, state = line.split()
+        if job in jobs and task.isdigit() and int(task) < len(jobs[job]):
+            active[jobs[job][int(task)]] = state
+    return active
+
+
+def submit_slurm(runs: list[Run], args, extra: list[str], runs_dir: Path, results_dir: Path | None) -> int:
+    """One job array per env of the runs not finished and not already queued; prints the job ids."""
+    if not args.dry_run and shutil.which("sbatch") is None:
+        raise UsageError("--launcher slurm: no sbatch on PATH (is this a Slurm login node?)")
+    active = {} if args.dry_run else slurm_active(runs_dir)
+    for name, state in active.items():
+        print(f"# {name}: already in Slurm ({state}), not submitted again")
+    for env in ENVS:
+        names = [r.name for r in runs if r.env == env and r.action != "skip" and r.name not in active]
+        if not names:
+            continue
+        script = slurm_script(env, names, args, extra, runs_dir, results_dir)
+        if args.dry_run:
+            print(script)
+            continue
+        (runs_dir / "slurm").mkdir(parents=True, exist_ok=True)
+        path = runs_dir / "slurm" / f"{env}-{time.strftime('%Y%m%d-%H%M%S')}.sbatch"
+        path.write_text(script)
+        out = subprocess.run(["sbatch", "--parsable", str(path)], capture_output=True, text=True)
+        if out.returncode != 0:
+            print(f"sweep: sbatch failed for {path}: {out.stderr.strip()}", file=sys.stderr)
+            return 1
+        job = out.stdout.strip().split(";")[0]
+        jobs_file = runs_dir / "slurm" / SLURM_JOBS
+        jobs = json.loads(jobs_file.read_text()) if jobs_file.exists() else {}
+        jobs[job] = names
+        jobs_file.write_text(json.dumps(jobs, indent=1))
+        print(f"submitted job array {job}: {len(names)} {env} runs ({path}); watch: squeue -j {job}")
+    return 0
 
 
 def parse_args(argv: list[str]):
@@ -361,6 +513,19 @@ def parse_args(argv: list[str]):
     parser.add_argument(
         "--status", action="store_true", help="print each run's state (done, running, resumable, failed, not started) and exit"
     )
+    parser.add_argument("--launcher", choices=("local", "slurm"), default="local", help="local processes (default) or Slurm")
+    slurm = parser.add_argument_group(
+        "Slurm (with --launcher slurm; defaults per env: walker 1 CPU, 2G, 2 h; CarRacing 2, 4G, 6 h)"
+    )
+    slurm.add_argument("--partition", help="sbatch --partition")
+    slurm.add_argument("--account", help="sbatch --account")
+    slurm.add_argument("--time", help="sbatch --time of every task, e.g. 4:00:00")
+    slurm.add_argument("--mem", help="sbatch --mem of every task, e.g. 4G")
+    slurm.add_argument("--cpus", type=int, help="sbatch --cpus-per-task of every task")
+    slurm.add_argument(
+        "--sbatch-arg", action="append", default=[], help="any other sbatch option, e.g. --sbatch-arg=--qos=long (repeatable)"
+    )
+    parser.add_argument("--task", help=argparse.SUPPRESS)  # inside a Slurm array task: run this one run
     args = parser.parse_args(argv)
     try:
         envs, methods, seeds = parse_envs(args.env), parse_methods(args.methods), parse_seeds(args.seeds)
@@ -368,6 +533,10 @@ def parse_args(argv: list[str]):
             raise UsageError(f"--total-timesteps must be > 0, got {args.total_timesteps}")
         if args.workers <= 0:
             raise UsageError(f"--workers must be > 0, got {args.workers}")
+        if args.cpus is not None and args.cpus <= 0:
+            raise UsageError(f"--cpus must be > 0, got {args.cpus}")
+        if args.task is not None:
+            parse_run_name(args.task)
         for flag in extra:
             if flag.split("=", 1)[0] in RESERVED_FLAGS or flag.split("=", 1)[0].replace("_", "-") in RESERVED_FLAGS:
                 raise UsageError(f"{flag} after `--`: the sweep sets it (use the sweep's own --seeds/--total-timesteps/...)")
@@ -380,15 +549,24 @@ def main(argv: list[str] | None = None) -> int:
     args, envs, methods, seeds, extra = parse_args(sys.argv[1:] if argv is None else argv)
     runs_dir = Path(args.runs_dir).resolve()
     results_dir = None if args.results is None else Path(args.results).resolve()
+    if args.task is not None:
+        return run_task(args.task, runs_dir, results_dir, args.total_timesteps, extra)
     runs = plan(envs, methods, seeds, runs_dir, args.total_timesteps, extra, results_dir)
     todo = [r for r in runs if r.action != "skip"]
     for r in runs:
         if r.action == "skip":
             r.status, r.note = "skipped", skip_note(r, args.total_timesteps, results_dir) or "results.json exists"
-    print(f"sweep: {len(runs)} runs ({len(todo)} to run, {len(runs) - len(todo)} done) in {runs_dir}, {args.workers} workers")
+    where = "Slurm" if args.launcher == "slurm" else f"{args.workers} workers"
+    print(f"sweep: {len(runs)} runs ({len(todo)} to run, {len(runs) - len(todo)} done) in {runs_dir}, {where}")
     if args.status:
         print_status(runs_dir, results_dir, runs)
         return 0
+    if args.launcher == "slurm":
+        try:
+            return submit_slurm(runs, args, extra, runs_dir, results_dir)
+        except UsageError as e:
+            print(f"sweep: {e}", file=sys.stderr)
+            return 2
     if args.dry_run:
         print(f"# commands (run from {ROOT}):")
         for r in runs:
