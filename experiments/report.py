@@ -71,7 +71,9 @@ METRICS = {
         ("walking_steps", "walking steps", "{:.1f}"),
     ],
 }
-CURVE_PREFIXES = ("upper_", "lower_", "mu_", "mean_")  # plotted per parameter; sigma_ shades mu_ +- sigma
+CURVE_PREFIXES = ("upper_", "lower_", "mu_", "mean_")  # plotted per parameter; SPREAD shades each +- its spread
+SPREAD = {"mu_": "sigma_", "mean_": "std_"}  # SPRL's sigma of its Gaussian, ALP-GMM's std of the psi it drew
+NO_CURRICULUM = ("vanilla", "random")  # the default psi, the full range: nothing grows
 PAPER_TEST_EPISODES = 500
 
 
@@ -391,6 +393,8 @@ def curriculum_keys(env: str, s: dict, grid: dict) -> dict:
     names = envs.param_space(env).names
     out = {}
     for row in s["rows"]:
+        if row["method"] in NO_CURRICULUM:
+            continue
         keys = set()
         for seed in row["seeds"]:
             for _, summary in grid[env][row["method"]][seed]["curriculum_curve"]:
@@ -402,7 +406,9 @@ def curriculum_keys(env: str, s: dict, grid: dict) -> dict:
 
 
 def plot_curriculum(env: str, s: dict, grid: dict, path: Path) -> bool:
-    """Rows: methods that log bounds or means; columns: parameters. Mean over seeds, ± 1 SEM shaded."""
+    """Rows: methods with a curriculum; columns: parameters, in their units (left) and as a fraction of their range
+    (right). Bounds: each seed thin, the mean over seeds thick. SPRL's mean and ALP-GMM's drawn psi: the mean over
+    seeds, shaded ± the distribution's own spread (mean over seeds)."""
     space = envs.param_space(env)
     keys = curriculum_keys(env, s, grid)
     if not keys:
@@ -421,22 +427,32 @@ def plot_curriculum(env: str, s: dict, grid: dict, path: Path) -> bool:
                 steps, mean, sem, _ = curve_stats([c for c in curves if c])
                 if steps.size == 0:
                     continue
-                (line,) = ax.plot(steps, mean, label=prefix.rstrip("_"))
-                ax.fill_between(steps, mean - sem, mean + sem, color=line.get_color(), alpha=0.2, linewidth=0)
-                if prefix == "mu_":  # SPRL: shade mu +- sigma (means over seeds)
-                    sig = [{int(st): float(v[f"sigma_{name}"]) for st, v in run if f"sigma_{name}" in v} for run in runs]
+                (line,) = ax.plot(steps, mean, label=prefix.rstrip("_"), linewidth=1.6)
+                if prefix in SPREAD:
+                    spread = f"{SPREAD[prefix]}{name}"
+                    sig = [{int(st): float(v[spread]) for st, v in run if spread in v} for run in runs]
                     s_steps, s_mean, _, _ = curve_stats([c for c in sig if c])
                     if s_steps.size == len(steps) and np.array_equal(s_steps, steps):
-                        ax.fill_between(steps, mean - s_mean, mean + s_mean, color=line.get_color(), alpha=0.1, linewidth=0)
-            ax.axhline(space.low[j], color="grey", linestyle="--", linewidth=0.8)
-            ax.axhline(space.high[j], color="grey", linestyle="--", linewidth=0.8)
+                        ax.fill_between(steps, mean - s_mean, mean + s_mean, color=line.get_color(), alpha=0.2, linewidth=0)
+                elif len(curves) > 1:
+                    for c in curves:
+                        ax.plot(list(c), list(c.values()), color=line.get_color(), linewidth=0.5, alpha=0.5)
+            lo, hi = float(space.low[j]), float(space.high[j])
+            ax.axhline(lo, color="grey", linestyle="--", linewidth=0.8)
+            ax.axhline(hi, color="grey", linestyle="--", linewidth=0.8)
+            frac = ax.secondary_yaxis(
+                "right", functions=(lambda v, lo=lo, hi=hi: (v - lo) / (hi - lo), lambda u, lo=lo, hi=hi: lo + u * (hi - lo))
+            )
+            frac.tick_params(labelsize=6)
             ax.set_title(f"{row_label(row)}: {name}", fontsize=9)
             ax.tick_params(labelsize=7)
             if i == len(rows) - 1:
                 ax.set_xlabel("training steps", fontsize=8)
             if len(keys[row["method"]]) > 1:
                 ax.legend(fontsize=7)
-    fig.suptitle(f"{ENV_TITLES.get(env, env)}: curriculum over training (mean ± 1 SEM over seeds; dashed: the range)")
+    title = "curriculum over training\nbounds: each seed thin, mean over seeds thick; SPRL, ALP-GMM: mean ± the distribution's"
+    title += " spread; dashed: the range; right axis: fraction of the range"
+    fig.suptitle(f"{ENV_TITLES.get(env, env)}: {title}", fontsize=10)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return True

@@ -66,7 +66,7 @@ def synthetic(tmp_path_factory):
     for seed, t in ((1, 60.0), (2, 120.0), (3, 180.0)):
         write_run(root, "reparam", seed, 10.0 * (seed - 1), t)
     for seed in (1, 2):
-        write_run(root, "vanilla", seed, -300.0 + 10.0 * (seed - 1), 30.0, upper=False)
+        write_run(root, "vanilla", seed, -300.0 + 10.0 * (seed - 1), 30.0)  # logs bounds, as the real Vanilla does
     return root
 
 
@@ -123,6 +123,14 @@ def test_report_numbers(synthetic, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "walker/vanilla: 2/3 seeds, missing seed(s) [3]" in err
     assert "missing seed(s) [3]" in (tmp_path / "report.md").read_text()
+    # the curriculum figure has a row for each method with a curriculum: not Vanilla, though its runs log bounds
+    grid = {
+        "walker": {
+            m: {seed: envs.read_results(synthetic / f"walker__{m}__{seed}" / "results.json") for seed in s_rows["seeds"]}
+            for m, s_rows in rows.items()
+        }
+    }
+    assert report.curriculum_keys("walker", s, grid) == {"reparam": ["upper_"]}
     for name in ("eval_curves_walker.png", "curriculum_walker.png", "iqm_ci_walker.png"):
         assert (tmp_path / name).stat().st_size > 1000, name
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
