@@ -1,4 +1,5 @@
 # SPRL (self-paced deep RL, Klink et al. 2020) + PPO on --env carracing|walker. See README "Baselines".
+import atexit
 import math
 import multiprocessing
 import os
@@ -507,6 +508,7 @@ def main(args):
     vec_cls = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
     env_fns = [make_env(args.env_id, args.max_episode_steps, args.gamma) for _ in range(args.num_envs)]
     vec = vec_cls(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    atexit.register(vec.close)  # its workers ignore Ctrl-C and SIGTERM (make_env): every exit closes them in order
     assert isinstance(vec.single_action_space, gym.spaces.Box), "only continuous action space is supported"
     x_space, psi_space = vec.single_observation_space[obs_key], vec.single_observation_space["params"]
 
