@@ -7,6 +7,7 @@
 Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_results``) and writes to ``--out``:
 
 * ``report.md``: everything below for every env, with the figures and the warnings;
+* ``paper_<env>.md`` / ``.tex``: ours beside the paper's tables 1-2 ("ours / paper" in each cell);
 * ``table_<env>.md`` / ``.tex``: paper tables 1-2, one row per method in the paper's order: training time,
   test reward (mean over seeds of each seed's mean ± std over seeds), the env's metrics;
 * ``per_seed_<env>.md`` / ``.tex``: paper tables 5-6, per seed mean ± std and IQM of the test returns, and
@@ -75,6 +76,35 @@ CURVE_PREFIXES = ("upper_", "lower_", "mu_", "mean_")  # plotted per parameter; 
 SPREAD = {"mu_": "sigma_", "mean_": "std_"}  # SPRL's sigma of its Gaussian, ALP-GMM's std of the psi it drew
 NO_CURRICULUM = ("vanilla", "random")  # the default psi, the full range: nothing grows
 PAPER_TEST_EPISODES = 500
+# The paper's tables 1-2 (training time, reward mean ± its ± , the METRICS in order) and the IQM averages of its
+# per-seed tables 5-6, for the side-by-side table. Time: hours (CarRacing), minutes (walker), as the paper gives it.
+PAPER_TIME_UNIT = {"carracing": "h", "walker": "min"}
+PAPER = {
+    "carracing": {  # time, reward, ±, IQM, collisions, collision ratio, tiles visited, grass ratio
+        "vanilla": (3.825, 540, 178, 565, 1.8484, 0.4234, 213, 0.3611),
+        "random": (3.798, 557, 174, 574, 1.1752, 0.1429, 208, 0.3737),
+        "manual": (3.729, 617, 166, 653, 0.3892, 0.0470, 214, 0.20737),
+        "sprl": (3.669, 528, 133, 537, 0.846, 0.10189, 195, 0.2810),
+        "alpgmm": (3.716, 508, 148, 528, 1.078, 0.1295, 192, 0.7895),
+        "frontier": (4.653, 500, 160, 511, 0.528, 0.0634, 182, 0.4826),
+        "reparam-r": (4.596, 542, 147, 567, 0.6516, 0.0779, 197, 0.5633),
+        "reparam": (4.5912, 448, 122, 474, 0.5784, 0.0691, 167, 1.8453),
+        "reparam-m": (4.714, 650, 134, 673, 0.601, 0.0729, 227, 0.2449),
+        "reparam-a": (4.548, 623, 153, 652, 0.5484, 0.0648, 218, 0.2059),
+    },
+    "walker": {  # time, reward, ±, IQM, pit-fall rate, slope-failure rate, slip-failure rate, steps covered
+        "vanilla": (9.638, 90, 144, 69, 0.0723, 0.362, 0.351, 110),
+        "random": (10.552, 111, 132, 125, 0.0997, 0.3944, 0.3852, 125),
+        "manual": (10.219, 117, 142, 125, 0.0855, 0.325, 0.311, 125),
+        "sprl": (10.526, 88, 142, 74, 0.1068, 0.380, 0.386, 110),
+        "alpgmm": (10.394, 116, 139, 125, 0.0916, 0.327, 0.310, 127),
+        "frontier": (10.772, 93, 139, 82, 0.1111, 0.368, 0.399, 113),
+        "reparam-r": (11.358, 109, 128, 121, 0.1022, 0.418, 0.422, 124),
+        "reparam": (10.428, 127, 136, 141, 0.1093, 0.379, 0.374, 128),
+        "reparam-m": (10.514, 112, 131, 122, 0.1076, 0.367, 0.374, 122),
+        "reparam-a": (10.529, 110, 137, 112, 0.141, 0.336, 0.327, 123),
+    },
+}
 
 
 # -- reading ----------------------------------------------------------------------------------------------------
@@ -328,6 +358,39 @@ def ci_table(env: str, s: dict, n_boot: int, boot_seed: int):
     return caption, header, rows, None
 
 
+def paper_table(env: str, s: dict):
+    """Ours beside the paper's tables 1-2: each cell "ours / paper", the paper's ± convention for the reward."""
+    unit = PAPER_TIME_UNIT[env]
+    caption = (
+        f"{ENV_TITLES.get(env, env)}: this repository's runs beside the paper's table {'1' if env == 'carracing' else '2'} "
+        f"(ours / paper). Reward: mean over seeds of each seed's mean test return ± mean over seeds of its standard "
+        f"deviation over the test episodes, the paper's convention (our std over seeds is in the main table). IQM: mean "
+        f"over seeds of each seed's IQM, with our 95% bootstrap CI; the paper's from its per-seed table. Training time "
+        f"in {unit}, on different hardware: ours is the wall clock of training, without the final test, on the machine "
+        f"named in docs/performance.md. The walker's last column is our walking steps beside the paper's 'steps "
+        f"covered'; our metrics are defined in docs/envs.md. {episodes_note(s)}."
+    )
+    header = ["method", "reward", "IQM [95% CI]", *(title for _, title, _ in METRICS[env]), f"training time ({unit})"]
+    rows, first_ablation = [], None
+    for row in s["rows"]:
+        if row["method"] in ABLATIONS and first_ablation is None:
+            first_ablation = len(rows)
+        paper = PAPER[env].get(row["method"])
+        ours_time = row["train_time_min"] / (60 if unit == "h" else 1)
+        ci = f" [{fmt(row['ci_low'], '{:.0f}')}, {fmt(row['ci_high'], '{:.0f}')}]" if math.isfinite(row["ci_low"]) else ""
+        both = lambda ours, theirs, spec: f"{ours} / {'n/a' if theirs is None else spec.format(theirs)}"  # noqa: E731
+        cells = [
+            row_label(row),
+            both(pm(row["mean"], row["episode_std"], "{:.0f}"), paper and f"{paper[1]} ± {paper[2]}", "{}"),
+            both(fmt(row["iqm"], "{:.0f}") + ci, paper and paper[3], "{}"),
+        ]
+        for k, (key, _, spec) in enumerate(METRICS[env]):
+            cells.append(both(fmt(row["metrics"].get(key), spec), paper and paper[4 + k], spec))
+        cells.append(both(fmt(ours_time, "{:.2f}"), paper and paper[0], "{:.2f}"))
+        rows.append(cells)
+    return caption, header, rows, first_ablation
+
+
 def markdown(caption: str, header: list, rows: list, first_ablation) -> str:
     lines = [f"*{caption}*", "", "| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]
     for i, cells in enumerate(rows):
@@ -531,6 +594,7 @@ def main(argv=None) -> int:
         title = ENV_TITLES.get(env, env)
         doc += [f"## {title}", ""]
         tables = {
+            f"paper_{env}": paper_table(env, s),
             f"table_{env}": main_table(env, s),
             f"per_seed_{env}": per_seed_table(env, s),
             f"iqm_ci_{env}": ci_table(env, s, args.bootstrap, args.bootstrap_seed),

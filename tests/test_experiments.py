@@ -123,6 +123,11 @@ def test_report_numbers(synthetic, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "walker/vanilla: 2/3 seeds, missing seed(s) [3]" in err
     assert "missing seed(s) [3]" in (tmp_path / "report.md").read_text()
+    # ours beside the paper's table 2: Reparam's reward in the paper's ± convention (mean of the seeds' stds)
+    paper = md_row(tmp_path / "paper_walker.md", "Reparam")
+    assert paper[1] == f"154 ± {std:.0f} / 127 ± 136" and paper[2].startswith("117 [") and paper[2].endswith("] / 141")
+    assert paper[3] == "0.0625 / 0.1093" and paper[-1] == "2.00 / 10.43"
+
     # the curriculum figure has a row for each method with a curriculum: not Vanilla, though its runs log bounds
     grid = {
         "walker": {
