@@ -482,7 +482,9 @@ def submit_slurm(runs: list[Run], args, extra: list[str], runs_dir: Path, result
         jobs_file = runs_dir / "slurm" / SLURM_JOBS
         jobs = json.loads(jobs_file.read_text()) if jobs_file.exists() else {}
         jobs[job] = names
-        jobs_file.write_text(json.dumps(jobs, indent=1))
+        tmp = jobs_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(jobs, indent=1))
+        os.replace(tmp, jobs_file)  # --status and the next submission read it
         print(f"submitted job array {job}: {len(names)} {env} runs ({path}); watch: squeue -j {job}")
     return 0
 
@@ -556,8 +558,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in runs:
         if r.action == "skip":
             r.status, r.note = "skipped", skip_note(r, args.total_timesteps, results_dir) or "results.json exists"
-    where = "Slurm" if args.launcher == "slurm" else f"{args.workers} workers"
-    print(f"sweep: {len(runs)} runs ({len(todo)} to run, {len(runs) - len(todo)} done) in {runs_dir}, {where}")
+    where = "" if args.status else ", Slurm" if args.launcher == "slurm" else f", {args.workers} workers"
+    print(f"sweep: {len(runs)} runs ({len(todo)} to run, {len(runs) - len(todo)} done) in {runs_dir}{where}")
     if args.status:
         print_status(runs_dir, results_dir, runs)
         return 0
