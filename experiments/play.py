@@ -3,6 +3,7 @@
     python experiments/play.py runs/<run>/best.pt                                  # the env's default psi, 1 episode
     python experiments/play.py runs/<run>/best.pt --params 0.7 0.13 --episodes 3 --seed 5
     python experiments/play.py runs/<run>/best.pt --gif docs/agent.gif             # an animated GIF of the first episode
+    python experiments/play.py runs/<run>/best.pt --strip docs/agent.png           # a still strip of 6 frames
     python experiments/play.py runs/<run>/best.pt --render human                   # a window (needs a display)
 
 The checkpoint (``best.pt`` or ``last.pt``) holds the arguments of the run that wrote it; they say which script
@@ -70,6 +71,23 @@ def load_agent(path: str):
     return agent.eval(), name
 
 
+def write_strip(agent, name: str, pair, path: str, n_frames: int, max_steps: int | None) -> tuple[dict, list[int]]:
+    """``n_frames`` frames of one episode, evenly spaced from the first to the last, side by side at half size, as
+    a PNG. Returns the episode's record and the steps shown."""
+    from PIL import Image  # only needed here
+
+    record, frames, _ = envs.protocol.play_episode(agent, name, pair, max_steps=max_steps, render_mode="rgb_array")
+    steps = [int(i) for i in np.linspace(0, len(frames) - 1, min(n_frames, len(frames))).round()]
+    images = [Image.fromarray(frames[i]) for i in steps]
+    w, h = images[0].width // 2, images[0].height // 2
+    strip = Image.new("RGB", (w * len(images) + 4 * (len(images) - 1), h), "white")  # 4-pixel white gaps
+    for k, image in enumerate(images):
+        strip.paste(image.resize((w, h), Image.LANCZOS), (k * (w + 4), 0))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    strip.save(path)
+    return record, steps
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", help="best.pt or last.pt of any training script")
@@ -77,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed+1, ...)")
     parser.add_argument("--episodes", type=int, default=1, help="number of episodes")
     parser.add_argument("--gif", default=None, help="write the first episode as an animated GIF here")
+    parser.add_argument("--strip", default=None, help="write frames of the first episode side by side as a PNG here")
+    parser.add_argument("--strip-frames", type=int, default=6, help="frames in the --strip PNG (default 6)")
     parser.add_argument("--render", choices=["none", "human"], default="none", help="human: show a window")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
     cli = parser.parse_args(argv)
@@ -85,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if cli.episodes < 1:
             raise envs.UsageError(f"--episodes must be >= 1, got {cli.episodes}")
+        if cli.strip_frames < 1:
+            raise envs.UsageError(f"--strip-frames must be >= 1, got {cli.strip_frames}")
         if cli.max_episode_steps is not None and cli.max_episode_steps < 1:
             raise envs.UsageError(f"--max-episode-steps must be >= 1, got {cli.max_episode_steps}")
         if cli.render == "human" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
@@ -103,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
             records = envs.evaluate_agent(agent, name, pairs, num_envs=1, asynchronous=False, max_steps=cli.max_episode_steps)
         if cli.gif:
             envs.record_gif(agent, name, pairs[0], cli.gif, max_steps=cli.max_episode_steps)
+        if cli.strip:
+            _, strip_steps = write_strip(agent, name, pairs[0], cli.strip, cli.strip_frames, cli.max_episode_steps)
     except envs.UsageError as e:
         print(f"play.py: error: {e}", file=sys.stderr)
         return 2
@@ -115,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mean return {returns.mean():.1f} +- {returns.std():.1f} over {len(records)} episodes")
     if cli.gif:
         print(f"gif: {cli.gif}")
+    if cli.strip:
+        print(f"strip: {cli.strip} (steps {', '.join(map(str, strip_steps))} of seed {pairs[0][1]})")
     return 0
 
 

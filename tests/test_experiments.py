@@ -325,6 +325,16 @@ def test_play_prints_every_episode_and_writes_a_gif(tiny_checkpoint, tmp_path, c
     from PIL import Image
 
     assert Image.open(gif).n_frames > 5
+    strip = tmp_path / "strip.png"
+    argv = [str(tiny_checkpoint), "--params", "2.9", "0.2", "0.01", "--strip", str(strip), "--strip-frames", "4"]
+    assert play.main([*argv, "--max-episode-steps", "30"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    length = int(out[1].split(" in ")[1].split()[0])  # "seed 0: return R in L steps (...)": L steps, L + 1 frames
+    assert out[-1] == f"strip: {strip} (steps 0, {round(length / 3)}, {round(2 * length / 3)}, {length} of seed 0)"
+    image = Image.open(strip)
+    frame = envs.protocol.play_episode(agent, name, (np.array([2.9, 0.2, 0.01]), 0), max_steps=1, render_mode="rgb_array")
+    w, h = frame[1][0].shape[1] // 2, frame[1][0].shape[0] // 2
+    assert image.format == "PNG" and image.size == (4 * w + 3 * 4, h)  # 4 half-size frames, 4-pixel gaps
     assert play.main([str(tiny_checkpoint), "--max-episode-steps", "120"]) == 0  # default psi, one episode
     assert capsys.readouterr().out.startswith("walker, psi = (f=2.5, rho=0, s=0)\nseed 0: return")
 
