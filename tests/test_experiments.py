@@ -339,6 +339,14 @@ def test_play_prints_every_episode_and_writes_a_gif(tiny_checkpoint, tmp_path, c
     assert capsys.readouterr().out.startswith("walker, psi = (f=2.5, rho=0, s=0)\nseed 0: return")
 
 
+def test_the_committed_walker_agent_plays_as_the_readme_says(capsys):
+    """results/pretrained/walker_reparam_seed0.pt still loads into today's agent and walks the easiest course."""
+    play = load_script(ROOT / "experiments" / "play.py")
+    assert play.main([str(ROOT / "results/pretrained/walker_reparam_seed0.pt"), "--params", "2.0", "0.0", "0.0"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[1].startswith("seed 0: return 250.8 in 1588 steps (failure none")
+
+
 def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
     import torch
 
