@@ -343,8 +343,9 @@ def test_the_committed_walker_agent_plays_as_the_readme_says(capsys):
     """results/pretrained/walker_reparam_seed0.pt still loads into today's agent and walks the easiest course."""
     play = load_script(ROOT / "experiments" / "play.py")
     assert play.main([str(ROOT / "results/pretrained/walker_reparam_seed0.pt"), "--params", "2.0", "0.0", "0.0"]) == 0
-    out = capsys.readouterr().out.splitlines()
-    assert out[1].startswith("seed 0: return 250.8 in 1588 steps (failure none")
+    line = capsys.readouterr().out.splitlines()[1]  # "seed 0: return 250.8 in 1588 steps (failure none, ..." here
+    ret, steps = float(line.split()[3]), int(line.split()[5])  # loose bounds: another CPU's floats may differ a little
+    assert ret > 200 and 1000 < steps <= 1600 and "(failure none" in line, line
 
 
 def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
