@@ -8,11 +8,11 @@ Every method is evaluated by this code on the same environments, which is what m
   Both are fixed functions of the env name alone: a NumPy generator seeded from a constant and the name's bytes,
   so they are the same on every call, machine and process. All 510 episode seeds of one env are distinct, so
   the two sets share no episode. Smoke tests use a prefix of a set (``test_set(name)[:k]``).
-* **Evaluation.** ``evaluate(act, name, pairs)`` runs the deterministic policy ``act`` once on each pair through
-  a gymnasium vector env and returns one record per episode, in the order of the pairs. Each episode is exactly
-  the one a single ``gym.make(ENV_IDS[name])`` would run after ``reset(seed=seed, options={"params": psi})``
-  (the env id's TimeLimit included): the vector env never autoresets, every sub-env is reset explicitly with
-  its own pair.
+* **Evaluation.** ``evaluate(act, name, pairs)`` runs the deterministic policy ``act`` once on each pair, on
+  a few sub-envs side by side, and returns one record per episode, in the order of the pairs. Each episode is
+  exactly the one a single ``gym.make(ENV_IDS[name])`` would run after ``reset(seed=seed, options={"params":
+  psi})`` (the env id's TimeLimit included): nothing autoresets, every sub-env is reset explicitly with its
+  own pair.
 * **Aggregates.** ``aggregate(records, name)``: mean, std and IQM (``iqm``) of the returns and the paper's
   metrics of that env.
 * **Results.** ``write_results`` / ``read_results``: one ``results.json`` per run, the only input of
@@ -36,7 +36,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.vector import AutoresetMode
 
 from envs.params import param_space
 
@@ -131,26 +130,91 @@ def _plain(value: Any, where: str = "value") -> Any:
     raise TypeError(f"{where}: cannot convert {type(value).__name__} to JSON")
 
 
-def _env_info(infos: dict, i: int) -> dict:
-    """The info of sub-env ``i`` out of a vector env's batched info dict."""
-    out = {}
-    for key, value in infos.items():
-        if key.startswith("_"):
-            continue
-        if isinstance(value, dict):
-            out[key] = _env_info(value, i)
-        else:
-            mask = infos.get(f"_{key}")  # which sub-envs reported this key
-            if mask is None or mask[i]:
-                out[key] = value[i]
-    return out
-
-
 def _make_env(env_id: str, kwargs: dict) -> gym.Env:
-    if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C and SIGTERM (which Slurm
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # sends to every process) are the caller's to handle
+    if multiprocessing.parent_process() is not None:  # a worker process: Ctrl-C and SIGTERM (which Slurm sends
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # to every process) are the caller's to handle
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
     return gym.make(env_id, **kwargs)
+
+
+def _worker(conn, env_fn) -> None:
+    """One sub-env in its own process: runs ``(method, args, kwargs)`` calls on it until ``None`` arrives."""
+    env = env_fn()
+    try:
+        while (call := conn.recv()) is not None:
+            method, args, kwargs = call
+            try:
+                result = (
+                    (env.observation_space, env.action_space) if method == "spaces" else getattr(env, method)(*args, **kwargs)
+                )
+                conn.send((True, result))
+            except Exception as e:  # the caller raises it, naming the sub-env
+                conn.send((False, f"{type(e).__name__}: {e}"))
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        env.close()
+
+
+class _SubEnvs:
+    """The sub-envs of one evaluation, each stepped on its own: an env whose episode is over idles instead of
+    playing a throwaway episode, as a gymnasium vector env would have to. In this process, or one worker
+    process per env (``asynchronous``), all called at once."""
+
+    def __init__(self, fns: list, asynchronous: bool, context: str | None):
+        self.envs, self.pipes, self.procs, self.pending = None, [], [], set()
+        if not asynchronous:
+            self.envs = [fn() for fn in fns]
+            return
+        ctx = multiprocessing.get_context(context)
+        for fn in fns:
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(child, fn), daemon=True)
+            proc.start()
+            child.close()
+            self.pipes.append(parent)
+            self.procs.append(proc)
+
+    def call(self, calls: dict[int, tuple[str, tuple, dict]]) -> dict[int, Any]:
+        """``{i: (method, args, kwargs)}`` -> ``{i: result}``; ``"spaces"`` gives (observation_space, action_space)."""
+        if self.envs is not None:
+            spaces = lambda e: (e.observation_space, e.action_space)  # noqa: E731
+            return {
+                i: spaces(self.envs[i]) if m == "spaces" else getattr(self.envs[i], m)(*a, **k)
+                for i, (m, a, k) in calls.items()
+            }
+        for i, c in calls.items():
+            self.pipes[i].send(c)
+            self.pending.add(i)
+        results = {}
+        for i in calls:
+            ok, value = self.pipes[i].recv()
+            self.pending.discard(i)
+            if not ok:
+                raise RuntimeError(f"evaluation sub-env {i}: {value}")
+            results[i] = value
+        return results
+
+    def close(self) -> None:
+        if self.envs is not None:
+            for env in self.envs:
+                env.close()
+            return
+        for i in self.pending:  # a call interrupted on our side: let its answer arrive before closing
+            if self.pipes[i].poll(10):
+                self.pipes[i].recv()
+        for pipe in self.pipes:
+            try:
+                pipe.send(None)
+            except OSError:
+                pass
+        for proc in self.procs:
+            proc.join(10)
+            if proc.is_alive():
+                proc.kill()  # SIGTERM would be ignored (_make_env)
+                proc.join()
+        for pipe in self.pipes:
+            pipe.close()
 
 
 def evaluate(
@@ -173,8 +237,9 @@ def evaluate(
     takes); rows of sub-envs that have no episode left to run are ignored. Actions are clipped to the action
     space, as in training.
 
-    ``num_envs`` sub-envs (at most ``len(pairs)``) run in an ``AsyncVectorEnv`` (``asynchronous=True``, one
-    process each, ``context`` = multiprocessing start method) or a ``SyncVectorEnv``. ``max_steps`` overrides
+    ``num_envs`` sub-envs (at most ``len(pairs)``) run in worker processes (``asynchronous=True``, one process
+    each, ``context`` = multiprocessing start method) or in this process; an env whose episode is over is not
+    stepped again until it gets the next pair, and idles once none is left. ``max_steps`` overrides
     the env id's time limit (smoke tests only: results are then not comparable). ``progress`` prints
     ``"{desc} 120/500 ..."`` lines to stderr at most every ``progress_interval_s`` seconds.
 
@@ -194,91 +259,77 @@ def evaluate(
         return []
     n = min(num_envs, len(todo))
     make_kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
-    fns = [functools.partial(_make_env, env_id, make_kwargs) for _ in range(n)]
-    # DISABLED autoreset: every episode starts from our own reset with its own seed and psi, never an autoreset.
-    if asynchronous and n > 1:
-        vec = gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.DISABLED, context=context)
-    else:
-        vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.DISABLED)
-    low, high = vec.single_action_space.low, vec.single_action_space.high
-    dtype = vec.single_action_space.dtype
-
-    def check_params(infos: dict, i: int, psi: np.ndarray) -> None:
-        # Cheap guard against a mis-dispatched reset: the env reports the parameters it uses.
-        used = _env_info(infos, i).get("params")
-        if used is not None and not np.allclose(np.asarray(used, np.float64), psi, rtol=1e-6, atol=0.0):
-            raise RuntimeError(f"{env_id} sub-env {i} reset with params {used}, expected {psi}")
-
-    def reset_one(i: int, psi: np.ndarray, seed: int):
-        # One sub-env per call: gymnasium passes the same options to every masked sub-env, but seeds per env.
-        mask = np.zeros(n, dtype=np.bool_)
-        mask[i] = True
-        seeds: list[int | None] = [None] * n
-        seeds[i] = seed
-        obs, infos = vec.reset(seed=seeds, options={"params": psi, "reset_mask": mask})
-        check_params(infos, i, psi)
-        return obs
-
+    subs = _SubEnvs([functools.partial(_make_env, env_id, make_kwargs) for _ in range(n)], asynchronous and n > 1, context)
     records: list[dict | None] = [None] * len(todo)
-    slot = [-1] * n  # index of the pair sub-env i runs, -1 while it idles
+    slot = [-1] * n  # index of the pair sub-env i runs, -1 once it idles
     ret = [0.0] * n
     length = [0] * n
     next_pair = done = 0
     start = last_print = time.monotonic()
     try:
-        # A masked reset needs every sub-env reset once (SyncVectorEnv batches all last observations): reset all
-        # with the first pair, which sub-env 0 keeps, then give each other sub-env its own pair.
-        psi0, seed0 = todo[0]
-        obs, infos = vec.reset(seed=[seed0] * n, options={"params": psi0})
-        check_params(infos, 0, psi0)
-        slot[0], next_pair = 0, 1
-        for i in range(1, n):
-            obs = reset_one(i, *todo[next_pair])
-            slot[i], next_pair = next_pair, next_pair + 1
+        obs_space, act_space = subs.call({0: ("spaces", (), {})})[0]
+        low, high, dtype = act_space.low, act_space.high, act_space.dtype
+        # The policy sees all n rows at every step (an idle env's last observation stays in its row, its action is
+        # dropped): each row's action is then computed exactly as in a batch of n live episodes.
+        batch = gym.vector.utils.create_empty_array(obs_space, n, fn=np.zeros)
+
+        def start_episodes(envs: list[int]) -> None:
+            # Every episode starts from an explicit reset with its own seed and psi, never from an autoreset.
+            nonlocal next_pair
+            calls = {}
+            for i in envs:
+                slot[i], next_pair = next_pair, next_pair + 1
+                psi, seed = todo[slot[i]]
+                calls[i] = ("reset", (), {"seed": seed, "options": {"params": psi}})
+            for i, (obs, info) in subs.call(calls).items():
+                used = info.get("params")  # cheap guard against a mis-dispatched reset: the env reports its psi
+                psi = todo[slot[i]][0]
+                if used is not None and not np.allclose(np.asarray(used, np.float64), psi, rtol=1e-6, atol=0.0):
+                    raise RuntimeError(f"{env_id} sub-env {i} reset with params {used}, expected {psi}")
+                for key in batch:
+                    batch[key][i] = obs[key]
+
+        start_episodes(list(range(n)))
         while done < len(todo):
-            actions = np.asarray(act(obs))
+            actions = np.asarray(act(batch))
             if actions.shape != (n, *low.shape):
                 raise ValueError(f"act returned actions of shape {actions.shape}, expected {(n, *low.shape)}")
             actions = np.clip(actions, low, high).astype(dtype, copy=False)
-            obs, rewards, terminated, truncated, infos = vec.step(actions)
-            done_before = done
-            for i in range(n):
-                if slot[i] >= 0:
-                    ret[i] += float(rewards[i])
-                    length[i] += 1
-                if not (terminated[i] or truncated[i]):
+            live = [i for i in range(n) if slot[i] >= 0]
+            results = subs.call({i: ("step", (actions[i],), {}) for i in live})
+            done_before, ended = done, []
+            for i in live:
+                obs, reward, terminated, truncated, info = results[i]
+                ret[i] += float(reward)
+                length[i] += 1
+                for key in batch:
+                    batch[key][i] = obs[key]
+                if not (terminated or truncated):
                     continue
-                if slot[i] >= 0:
-                    k = slot[i]
-                    psi, seed = todo[k]
-                    info = _plain(_env_info(infos, i))
-                    info.pop("params", None)
-                    records[k] = {
-                        "return": ret[i],
-                        "length": length[i],
-                        "terminated": bool(terminated[i]),
-                        "truncated": bool(truncated[i]),
-                        "params": psi.tolist(),
-                        "seed": seed,
-                    }
-                    for key, value in info.items():
-                        records[k].setdefault(key, value)  # metrics, without overriding the fields above
-                    done += 1
-                    ret[i], length[i] = 0.0, 0
-                if next_pair < len(todo):
-                    slot[i], next_pair = next_pair, next_pair + 1
-                    obs = reset_one(i, *todo[slot[i]])
-                else:
-                    # Nothing left for this sub-env, but the vector env steps all of them and a finished episode
-                    # must not be stepped on: give it a valid episode (any pair) and discard the outcome.
-                    slot[i] = -1
-                    obs = reset_one(i, *todo[-1])
+                psi, seed = todo[slot[i]]
+                info = _plain(info)
+                info.pop("params", None)
+                record = {
+                    "return": ret[i],
+                    "length": length[i],
+                    "terminated": bool(terminated),
+                    "truncated": bool(truncated),
+                    "params": psi.tolist(),
+                    "seed": seed,
+                }
+                for key, value in info.items():
+                    record.setdefault(key, value)  # metrics, without overriding the fields above
+                records[slot[i]] = record
+                done += 1
+                ret[i], length[i], slot[i] = 0.0, 0, -1
+                ended.append(i)
+            start_episodes(ended[: len(todo) - next_pair])  # the others idle: no pair is left for them
             now = time.monotonic()
             if progress and done > done_before and (now - last_print >= progress_interval_s or done == len(todo)):
                 last_print = now
                 print(f"{desc} {done}/{len(todo)} ({name}, {now - start:.0f}s)", file=sys.stderr, flush=True)
     finally:
-        vec.close()
+        subs.close()
     return records  # type: ignore[return-value]  # all filled: done == len(todo)
 
 

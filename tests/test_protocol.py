@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import math
+import multiprocessing
 import os
 import stat
 import subprocess
@@ -253,6 +254,40 @@ def test_evaluate_more_envs_than_pairs_and_progress(walker_pairs, reference, cap
     assert [r["return"] for r in records] == [ref[0] for ref in reference[:2]]
     err = capsys.readouterr().err
     assert "test 1/2" in err and "test 2/2" in err
+
+
+class _CountSteps(gym.Wrapper):
+    calls: list = []
+
+    def step(self, action):
+        _CountSteps.calls.append(1)
+        if len(_CountSteps.calls) == 30 and getattr(self, "fail_at_30", False):
+            raise ValueError("a broken env")
+        return self.env.step(action)
+
+
+def test_evaluate_steps_only_live_episodes(walker_pairs, reference, monkeypatch):
+    """A sub-env whose episode is over is stepped no more: env steps = the episodes' lengths, with 4 sub-envs on 5
+    episodes of different lengths (a gymnasium vector env would step the idle ones too)."""
+    real = envs.protocol._make_env
+    monkeypatch.setattr(envs.protocol, "_make_env", lambda env_id, kwargs: _CountSteps(real(env_id, kwargs)))
+    _CountSteps.calls = []
+    records = envs.evaluate(_policy, "walker", walker_pairs, num_envs=4, asynchronous=False, max_steps=MAX_STEPS)
+    assert [r["return"] for r in records] == [ref[0] for ref in reference]
+    assert len(_CountSteps.calls) == sum(r["length"] for r in records)
+
+
+def test_evaluate_names_a_failing_worker_and_closes_the_others(walker_pairs, monkeypatch):
+    def broken(env_id, kwargs):
+        env = _CountSteps(envs.protocol.gym.make(env_id, **kwargs))
+        env.fail_at_30 = True
+        return env
+
+    monkeypatch.setattr(envs.protocol, "_make_env", broken)  # forked workers inherit it
+    _CountSteps.calls = []
+    with pytest.raises(RuntimeError, match=r"evaluation sub-env \d: ValueError: a broken env"):
+        envs.evaluate(_policy, "walker", walker_pairs, num_envs=2, asynchronous=True, max_steps=MAX_STEPS, context="fork")
+    assert not multiprocessing.active_children()
 
 
 def test_evaluate_errors(walker_pairs):
