@@ -448,6 +448,8 @@ def slurm_active(runs_dir: Path) -> dict[str, str]:
         out = subprocess.run(["squeue", "-h", "-r", "-o", "%F %K %T"], capture_output=True, text=True, timeout=30)
     except (OSError, ValueError, subprocess.SubprocessError):
         return {}
+    if out.returncode != 0:
+        print(f"sweep: warning: squeue failed ({out.stderr.strip()}): Slurm's states are unknown", file=sys.stderr)
     active = {}
     for line in out.stdout.splitlines():
         job, task, state = line.split()
