@@ -17,7 +17,7 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
 * ``eval_curves_<env>.png``: E_eval return during training, mean ± 1 SEM over seeds (paper figure 4);
 * ``curriculum_<env>.png``: the curriculum's bounds (upper/lower) or distribution means per method and
   parameter over training, mean over seeds (paper figure 5);
-* ``summary.json``: the numbers of the tables.
+* ``summary.json``: the numbers of the tables, and the git commit of every run.
 
 An incomplete grid (a method without some seed, relative to the methods and seeds found in that env, or to
 ``--methods``/``--seeds`` when given) is printed as a warning and marked in the tables, e.g. "(3/5 seeds)".
@@ -273,7 +273,17 @@ def build(grid: dict, envs_wanted, methods_wanted, seeds_wanted, n_boot: int, bo
         steps = sorted({r["args"].get("total_timesteps") for r in used if isinstance(r.get("args"), dict)}, key=str)
         if len(steps) > 1:
             warnings.append(f"{env}: runs trained for different --total-timesteps {steps}")
+        commits: dict[str, list[str]] = {}  # the git commit each run's results.json was written on -> its runs
+        for m in methods:
+            for seed in seeds:
+                r = found.get(m, {}).get(seed)
+                if r is not None:
+                    dirty = " (uncommitted changes)" if r.get("git_dirty") else ""
+                    commits.setdefault(f"{str(r.get('git_commit'))[:7]}{dirty}", []).append(f"{label(m)} {seed}")
+        if any("uncommitted" in c for c in commits):
+            warnings.append(f"{env}: some runs were made with uncommitted changes (see the commits line)")
         summary[env] = {"methods": methods, "seeds": seeds, "test_episodes": test_n, "total_timesteps": steps, "rows": rows}
+        summary[env]["commits"] = commits
     return summary
 
 
@@ -593,6 +603,9 @@ def main(argv=None) -> int:
     for env, s in summary.items():
         title = ENV_TITLES.get(env, env)
         doc += [f"## {title}", ""]
+        doc += ["Commits the runs' results.json were written on (a resumed run's: where it finished): "]
+        doc[-1] += "; ".join(f"`{c}`: {', '.join(runs)}" for c, runs in s["commits"].items()) + "."
+        doc += [""]
         tables = {
             f"paper_{env}": paper_table(env, s),
             f"table_{env}": main_table(env, s),

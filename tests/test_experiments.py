@@ -123,6 +123,11 @@ def test_report_numbers(synthetic, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "walker/vanilla: 2/3 seeds, missing seed(s) [3]" in err
     assert "missing seed(s) [3]" in (tmp_path / "report.md").read_text()
+    # which commit every run comes from
+    assert "`synthet`: Vanilla 1, Vanilla 2, Reparam 1, Reparam 2, Reparam 3." in (tmp_path / "report.md").read_text()
+    assert summary["envs"]["walker"]["commits"] == {
+        "synthet": ["Vanilla 1", "Vanilla 2", "Reparam 1", "Reparam 2", "Reparam 3"]
+    }
     # ours beside the paper's table 2: Reparam's reward in the paper's ± convention (mean of the seeds' stds)
     paper = md_row(tmp_path / "paper_walker.md", "Reparam")
     assert paper[1] == f"154 ± {std:.0f} / 127 ± 136" and paper[2].startswith("117 [") and paper[2].endswith("] / 141")
