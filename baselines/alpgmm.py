@@ -1,10 +1,8 @@
 # ALP-GMM (absolute learning progress + GMM, Portelas et al. 2019) + PPO on --env carracing|walker. See README "Baselines".
 import atexit
 import math
-import multiprocessing
 import os
 import random
-import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -133,9 +131,7 @@ class Args:
 # === shared block 1: identical in every training script (tests/test_consistency.py) ===
 def make_env(env_id, max_episode_steps, gamma):
     def thunk():
-        if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C and SIGTERM (which
-            signal.signal(signal.SIGINT, signal.SIG_IGN)  # Slurm sends to every process) are the trainer's to handle
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        envs.leave_signals_to_parent()  # in an AsyncVectorEnv worker, Ctrl-C and SIGTERM are the trainer's to handle
         env = gym.make(env_id, **({} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}))
         env = envs.DiscountedReturn(gym.wrappers.RecordEpisodeStatistics(env), gamma)
         return envs.EpisodeReplay(env)  # records (seed, psi, actions): a resumed run continues exactly
@@ -482,7 +478,7 @@ def main(args):
     vec_cls = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
     env_fns = [make_env(args.env_id, args.max_episode_steps, args.gamma) for _ in range(args.num_envs)]
     vec = vec_cls(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    atexit.register(vec.close)  # its workers ignore Ctrl-C and SIGTERM (make_env): every exit closes them in order
+    atexit.register(vec.close)  # its workers leave Ctrl-C and SIGTERM to us (make_env): every exit closes them
     assert isinstance(vec.single_action_space, gym.spaces.Box), "only continuous action space is supported"
     x_space, psi_space = vec.single_observation_space[obs_key], vec.single_observation_space["params"]
 

@@ -41,7 +41,16 @@ from envs.replay import (
     save_atomic,
     save_checkpoint,
 )
-from envs.training import PhaseTimer, UsageError, check_args, default_signals, open_run, print_progress, stop_on_signals
+from envs.training import (
+    PhaseTimer,
+    UsageError,
+    check_args,
+    default_signals,
+    leave_signals_to_parent,
+    open_run,
+    print_progress,
+    stop_on_signals,
+)
 from envs.walker import BipedalWalkerTerrain
 
 OBS_KEYS = {"carracing": "image", "walker": "state"}  # the observation x beside psi = obs["params"]
@@ -58,4 +67,4 @@ __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agen
 __all__ += ["record_gif", "final_test", "resume_args"]
 __all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint"]
 __all__ += ["PhaseTimer", "UsageError", "check_args", "default_signals", "open_run", "print_progress"]
-__all__ += ["stop_on_signals"]
+__all__ += ["leave_signals_to_parent", "stop_on_signals"]

@@ -26,7 +26,6 @@ import functools
 import json
 import multiprocessing
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -38,6 +37,7 @@ import gymnasium as gym
 import numpy as np
 
 from envs.params import param_space
+from envs.training import leave_signals_to_parent
 
 __all__ = [
     "EVAL_SET_SIZE",
@@ -131,10 +131,13 @@ def _plain(value: Any, where: str = "value") -> Any:
 
 
 def _make_env(env_id: str, kwargs: dict) -> gym.Env:
-    if multiprocessing.parent_process() is not None:  # a worker process: Ctrl-C and SIGTERM (which Slurm sends
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # to every process) are the caller's to handle
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    leave_signals_to_parent()
     return gym.make(env_id, **kwargs)
+
+
+def _call(env: gym.Env, method: str, args: tuple, kwargs: dict) -> Any:
+    """``env.method(*args, **kwargs)``; ``"spaces"`` gives ``(observation_space, action_space)``."""
+    return (env.observation_space, env.action_space) if method == "spaces" else getattr(env, method)(*args, **kwargs)
 
 
 def _worker(conn, env_fn) -> None:
@@ -142,12 +145,8 @@ def _worker(conn, env_fn) -> None:
     env = env_fn()
     try:
         while (call := conn.recv()) is not None:
-            method, args, kwargs = call
             try:
-                result = (
-                    (env.observation_space, env.action_space) if method == "spaces" else getattr(env, method)(*args, **kwargs)
-                )
-                conn.send((True, result))
+                conn.send((True, _call(env, *call)))
             except Exception as e:  # the caller raises it, naming the sub-env
                 conn.send((False, f"{type(e).__name__}: {e}"))
     except (EOFError, KeyboardInterrupt):
@@ -176,13 +175,9 @@ class _SubEnvs:
             self.procs.append(proc)
 
     def call(self, calls: dict[int, tuple[str, tuple, dict]]) -> dict[int, Any]:
-        """``{i: (method, args, kwargs)}`` -> ``{i: result}``; ``"spaces"`` gives (observation_space, action_space)."""
+        """``{i: (method, args, kwargs)}`` -> ``{i: result}`` (see :func:`_call`)."""
         if self.envs is not None:
-            spaces = lambda e: (e.observation_space, e.action_space)  # noqa: E731
-            return {
-                i: spaces(self.envs[i]) if m == "spaces" else getattr(self.envs[i], m)(*a, **k)
-                for i, (m, a, k) in calls.items()
-            }
+            return {i: _call(self.envs[i], *c) for i, c in calls.items()}
         for i, c in calls.items():
             self.pipes[i].send(c)
             self.pending.add(i)
@@ -211,7 +206,7 @@ class _SubEnvs:
         for proc in self.procs:
             proc.join(10)
             if proc.is_alive():
-                proc.kill()  # SIGTERM would be ignored (_make_env)
+                proc.kill()  # SIGTERM would be ignored (leave_signals_to_parent)
                 proc.join()
         for pipe in self.pipes:
             pipe.close()

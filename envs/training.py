@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import atexit
 import dataclasses
+import multiprocessing
 import os
 import signal
 import sys
@@ -78,6 +79,14 @@ def stop_on_signals() -> list:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return requested
+
+
+def leave_signals_to_parent() -> None:
+    """In a worker process (a vector env's or an evaluation's sub-env): Ctrl-C and SIGTERM, which Slurm sends to
+    every process of a job, are the parent's to handle; it closes its workers in order when it stops."""
+    if multiprocessing.parent_process() is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def default_signals() -> None:

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import ENV, ROOT
+from helpers import ENV, ROOT, run_script
 
 import envs
 
@@ -92,15 +92,7 @@ def test_sigterm_to_every_process_of_a_run_with_env_workers_still_writes_last_pt
     which needs them to write last.pt. The resumed run ends as an uninterrupted one."""
     script = ROOT / "reparam_ppo_walker.py"
     args = [*TINY, "--async-envs", "--total-timesteps", "3000", "--eval-freq", "1000", "--checkpoint-freq", "100"]
-    whole = subprocess.run(
-        [sys.executable, str(script), *args, "--runs-dir", str(tmp_path), "--run-name", "whole"],
-        cwd=ROOT,
-        env=ENV,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert whole.returncode == 0, whole.stderr[-2000:]
+    run_script(script, args, tmp_path, "whole")  # asserts exit 0
     cmd = [sys.executable, str(script), *args, "--runs-dir", str(tmp_path), "--run-name", "run"]
     proc = subprocess.Popen(
         cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
@@ -111,10 +103,7 @@ def test_sigterm_to_every_process_of_a_run_with_env_workers_still_writes_last_pt
     assert proc.returncode == 143, stderr[-2000:]
     last = tmp_path / "run" / "last.pt"
     assert last.exists() and not (tmp_path / "run" / "results.json").exists()
-    resume = subprocess.run(
-        [sys.executable, str(script), "--resume", str(last)], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300
-    )
-    assert resume.returncode == 0, resume.stderr[-2000:]
+    run_script(script, ["--resume", str(last)], tmp_path, "ignored")  # the run continues in its own directory
     a, b = (envs.read_results(tmp_path / name / "results.json") for name in ("whole", "run"))
     assert a["eval_curve"] == b["eval_curve"] and a["test_episodes"] == b["test_episodes"]
 
