@@ -261,23 +261,20 @@ class Sweep:
             run.tail = log_tail(log_path)
         return run
 
-    def forward(self, signum: int) -> None:
-        """Start nothing new; pass ``signum`` on to the running scripts (SIGTERM: finish the update, write last.pt)."""
+    def forward(self, signum: int) -> list[subprocess.Popen]:
+        """Start nothing new; pass ``signum`` on to the running scripts (SIGINT, SIGTERM: they finish the update and
+        write last.pt). Returns the scripts signalled."""
         with self.lock:
             self.stopping.set()
             procs = list(self.procs)
         for p in procs:
             if p.poll() is None:
                 p.send_signal(signum)
+        return procs
 
     def stop(self) -> None:
         """Start nothing new; interrupt the running scripts (SIGINT: they exit cleanly, last.pt stays), then kill."""
-        with self.lock:
-            self.stopping.set()
-            procs = list(self.procs)
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
+        procs = self.forward(signal.SIGINT)
         for p in procs:
             try:
                 p.wait(timeout=30)
@@ -286,11 +283,16 @@ class Sweep:
                 p.wait()
 
 
-def copy_atomic(src: Path, dst: Path) -> None:
+def write_atomic(dst: Path, data: bytes) -> None:
+    """``dst`` holds either its old content or ``data``, never a part: a temporary file, then a rename."""
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.parent / f".{dst.name}.{os.getpid()}.tmp"
-    shutil.copyfile(src, tmp)
+    tmp.write_bytes(data)
     os.replace(tmp, dst)
+
+
+def copy_atomic(src: Path, dst: Path) -> None:
+    write_atomic(dst, src.read_bytes())
 
 
 def format_wall(seconds: float) -> str:
@@ -484,9 +486,7 @@ def submit_slurm(runs: list[Run], args, extra: list[str], runs_dir: Path, result
         jobs_file = runs_dir / "slurm" / SLURM_JOBS
         jobs = json.loads(jobs_file.read_text()) if jobs_file.exists() else {}
         jobs[job] = names
-        tmp = jobs_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(jobs, indent=1))
-        os.replace(tmp, jobs_file)  # --status and the next submission read it
+        write_atomic(jobs_file, json.dumps(jobs, indent=1).encode())  # --status and the next submission read it
         print(f"submitted job array {job}: {len(names)} {env} runs ({path}); watch: squeue -j {job}")
     return 0
 
