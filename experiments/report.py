@@ -19,6 +19,12 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
   parameter over training, mean over seeds (paper figure 5);
 * ``summary.json``: the numbers of the tables, and the git commit of every run.
 
+``--readme README.md`` also writes each table into that file, between the lines ``<!-- report:NAME -->`` and
+``<!-- /report:NAME -->`` (NAME: a table above, e.g. ``paper_walker``), so a README's table is the report's.
+``--check`` writes nothing: it regenerates the report in a temporary directory and exits 1, naming each file,
+when ``--out`` (or a README block) differs from what the results.json files give. Figures are compared by
+their pixels, so a PNG re-saved with other metadata still matches.
+
 An incomplete grid (a method without some seed, relative to the methods and seeds found in that env, or to
 ``--methods``/``--seeds`` when given) is printed as a warning and marked in the tables, e.g. "(3/5 seeds)".
 """
@@ -28,7 +34,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -569,6 +577,8 @@ def parse_args(argv):
     parser.add_argument("--bootstrap", type=int, default=2000, help="bootstrap resamples of the IQM CI (default 2000)")
     parser.add_argument("--bootstrap-seed", type=int, default=0, help="generator seed of the bootstrap (default 0)")
     parser.add_argument("--no-figures", action="store_true", help="tables only")
+    parser.add_argument("--readme", default=None, help="also write the tables into this file's report blocks")
+    parser.add_argument("--check", action="store_true", help="write nothing; exit 1 where --out or --readme is stale")
     args = parser.parse_args(argv)
     try:
         envs_wanted = parse_envs(args.env) if args.env else None
@@ -578,15 +588,17 @@ def parse_args(argv):
             raise UsageError(f"--bootstrap must be >= 1, got {args.bootstrap}")
         if not Path(args.runs_dir).is_dir():
             raise UsageError(f"RUNS_DIR {args.runs_dir} is not a directory")
+        if args.readme and not Path(args.readme).is_file():
+            raise UsageError(f"--readme {args.readme} is not a file")
+        if args.check and not Path(args.out).is_dir():
+            raise UsageError(f"--check: --out {args.out} is not a directory (nothing to check)")
     except UsageError as e:
         parser.error(str(e))
     return args, envs_wanted, methods, seeds
 
 
-def main(argv=None) -> int:
-    args, envs_wanted, methods, seeds = parse_args(sys.argv[1:] if argv is None else argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+def generate(args, out: Path, envs_wanted, methods, seeds) -> int:
+    """Every table and figure of the report, written to ``out``; 1 when no results.json is usable."""
     warnings: list[str] = []
     grid = load_runs(Path(args.runs_dir), warnings)
     summary = build(grid, envs_wanted, methods, seeds, args.bootstrap, args.bootstrap_seed, warnings)
@@ -629,6 +641,88 @@ def main(argv=None) -> int:
     (out / "summary.json").write_text(json.dumps(_jsonable({"warnings": warnings, "envs": summary}), indent=1) + "\n")
     print(f"report: {', '.join(summary)}: {sum(len(s['rows']) for s in summary.values())} method rows -> {out}")
     return 0
+
+
+# -- README blocks and --check ----------------------------------------------------------------------------------
+BLOCK = re.compile(r"(<!-- report:([\w-]+) -->\n)(.*?)(<!-- /report:\2 -->)", re.DOTALL)
+
+
+def fill_readme(text: str, out: Path) -> tuple[str, list[str]]:
+    """``text`` with every report block replaced by the table of its name in ``out``; and the problems found."""
+    problems = []
+
+    def table(match):
+        path = out / f"{match.group(2)}.md"
+        if not path.is_file():
+            problems.append(f"block report:{match.group(2)} names no table of this report")
+            return match.group(0)
+        return match.group(1) + path.read_text().rstrip("\n") + "\n" + match.group(4)
+
+    filled = BLOCK.sub(table, text)
+    if not BLOCK.search(text):
+        problems.append("no <!-- report:NAME --> ... <!-- /report:NAME --> block")
+    return filled, problems
+
+
+def _same(a: Path, b: Path) -> bool:
+    """Equal bytes; for figures, equal pixels (PNG metadata may differ)."""
+    if a.read_bytes() == b.read_bytes():
+        return True
+    if a.suffix != ".png":
+        return False
+    from PIL import Image, ImageChops
+
+    with Image.open(a) as x, Image.open(b) as y:
+        return (
+            x.size == y.size and ImageChops.difference(x.convert("RGBA"), y.convert("RGBA")).getbbox(alpha_only=False) is None
+        )
+
+
+def check(fresh: Path, committed: Path) -> list[str]:
+    """The files of ``committed`` that differ from, are missing in, or are not made by the regenerated ``fresh``."""
+    made = {p.name for p in fresh.iterdir()}
+    have = {p.name for p in committed.iterdir() if p.is_file()}
+    stale = [
+        f"{committed / n}: differs from the regenerated file"
+        for n in sorted(made & have)
+        if not _same(fresh / n, committed / n)
+    ]
+    stale += [f"{committed / n}: missing" for n in sorted(made - have)]
+    stale += [f"{committed / n}: not made by the report (left from an older one?)" for n in sorted(have - made)]
+    return stale
+
+
+def main(argv=None) -> int:
+    args, envs_wanted, methods, seeds = parse_args(sys.argv[1:] if argv is None else argv)
+    if args.check:
+        with tempfile.TemporaryDirectory() as tmp:
+            if generate(args, Path(tmp), envs_wanted, methods, seeds) != 0:
+                return 1
+            stale = check(Path(tmp), Path(args.out))
+            if args.readme:
+                text = Path(args.readme).read_text()
+                filled, problems = fill_readme(text, Path(tmp))
+                stale += [f"{args.readme}: {p}" for p in problems]
+                if filled != text:
+                    stale.append(f"{args.readme}: a report block differs from the regenerated table")
+        for line in stale:
+            print(f"report: stale: {line}", file=sys.stderr)
+        if stale:
+            print("report: --check failed; regenerate with the same command without --check", file=sys.stderr)
+            return 1
+        print(f"report: --check: {args.out}{' and ' + args.readme if args.readme else ''} match the results.json files")
+        return 0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    code = generate(args, out, envs_wanted, methods, seeds)
+    if code == 0 and args.readme:
+        filled, problems = fill_readme(Path(args.readme).read_text(), out)
+        if problems:
+            print(f"report: error: {args.readme}: {'; '.join(problems)}", file=sys.stderr)
+            return 1
+        Path(args.readme).write_text(filled)
+        print(f"report: tables written into {args.readme}")
+    return code
 
 
 if __name__ == "__main__":

@@ -163,6 +163,61 @@ def test_report_expected_grid_and_aliases(synthetic, tmp_path, capsys):
     assert not list(tmp_path.glob("*.png"))
 
 
+def test_report_readme_block_and_check(synthetic, tmp_path, capsys):
+    readme = tmp_path / "README.md"
+    readme.write_text("# Title\n\n<!-- report:paper_walker -->\nold table\n<!-- /report:paper_walker -->\n\nrest\n")
+    out, args = tmp_path / "out", ["--bootstrap", "500", "--no-figures", "--readme", str(readme)]
+    assert report.main([str(synthetic), "--out", str(out), *args]) == 0
+    text = readme.read_text()
+    table = (out / "paper_walker.md").read_text()
+    assert text == f"# Title\n\n<!-- report:paper_walker -->\n{table.rstrip()}\n<!-- /report:paper_walker -->\n\nrest\n"
+    assert report.main([str(synthetic), "--out", str(out), *args, "--check"]) == 0
+    assert "match the results.json files" in capsys.readouterr().out
+    assert report.main([str(synthetic), "--out", str(out), *args]) == 0 and readme.read_text() == text  # idempotent
+
+    # --check names every stale file and writes nothing
+    (out / "table_walker.md").write_text("edited by hand\n")
+    (out / "per_seed_walker.tex").unlink()
+    (out / "old_walker.md").write_text("from an older report\n")
+    readme.write_text(text.replace("| Reparam", "| Edited", 1))
+    assert report.main([str(synthetic), "--out", str(out), *args, "--check"]) == 1
+    err = capsys.readouterr().err
+    assert f"{out / 'table_walker.md'}: differs" in err and f"{out / 'per_seed_walker.tex'}: missing" in err
+    assert f"{out / 'old_walker.md'}: not made by the report" in err
+    assert f"{readme}: a report block differs" in err
+    assert (out / "table_walker.md").read_text() == "edited by hand\n" and not (out / "per_seed_walker.tex").exists()
+
+    # a README without a block, or with a block naming no table, is an error, not a silent no-op
+    readme.write_text("no block\n")
+    assert report.main([str(synthetic), "--out", str(out), *args]) == 1
+    assert "no <!-- report:NAME -->" in capsys.readouterr().err
+    readme.write_text("<!-- report:table_nope -->\n<!-- /report:table_nope -->\n")
+    assert report.main([str(synthetic), "--out", str(out), *args]) == 1
+    assert "block report:table_nope names no table" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        report.main([str(synthetic), "--out", str(tmp_path / "none"), "--check"])
+    assert e.value.code == 2 and "nothing to check" in capsys.readouterr().err
+
+
+def test_report_check_compares_figures_by_pixels(tmp_path):
+    from PIL import Image
+
+    Image.new("RGB", (4, 3), (10, 20, 30)).save(tmp_path / "a.png")
+    Image.new("RGB", (4, 3), (10, 20, 30)).save(tmp_path / "b.png", pnginfo=_info("Software", "other"))
+    Image.new("RGB", (4, 3), (10, 20, 31)).save(tmp_path / "c.png")
+    assert (tmp_path / "a.png").read_bytes() != (tmp_path / "b.png").read_bytes()
+    assert report._same(tmp_path / "a.png", tmp_path / "b.png")
+    assert not report._same(tmp_path / "a.png", tmp_path / "c.png")
+
+
+def _info(key, value):
+    from PIL import PngImagePlugin
+
+    info = PngImagePlugin.PngInfo()
+    info.add_text(key, value)
+    return info
+
+
 def test_bootstrap_matches_iqm():
     rng = np.random.default_rng(1)
     seeds = [rng.normal(m, 5.0, size=40) for m in (0.0, 3.0, 6.0)]
