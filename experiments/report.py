@@ -12,6 +12,8 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
   test reward (mean over seeds of each seed's mean ± std over seeds), the env's metrics;
 * ``per_seed_<env>.md`` / ``.tex``: paper tables 5-6, per seed mean ± std and IQM of the test returns, and
   their average;
+* ``by_param_<env>.md`` / ``.tex``: the test return by parameter (each parameter's range in thirds), which shows
+  where on the test set a method fails;
 * ``iqm_ci_<env>.md`` / ``.tex`` / ``.png``: the IQM of each method with a 95% stratified-bootstrap confidence
   interval (seeds resampled, then the episodes within each seed);
 * ``eval_curves_<env>.png``: E_eval return during training, mean ± 1 SEM over seeds (paper figure 4);
@@ -231,11 +233,39 @@ def method_stats(env: str, method: str, by_seed: dict, expected_seeds: list, n_b
         lacking = len(episodes) - len(with_episodes)
         warnings.append(f"{env}/{method}: {lacking} run(s) without test episodes, left out of the CI")
     out["episodes"] = int(sum(x.size for x in with_episodes))
+    out["by_param"] = returns_by_param(env, runs)
     if with_episodes:
         rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{method}".encode()]))
         _, out["ci_low"], out["ci_high"] = bootstrap_iqm(with_episodes, n_boot=n_boot, rng=rng)
     else:
         out["ci_low"] = out["ci_high"] = math.nan
+    return out
+
+
+BINS = 3  # the test return by parameter: thirds of each parameter's range
+
+
+def param_bins(env: str) -> list[tuple[str, float, float]]:
+    """(parameter, low, high) of every bin: BINS equal parts of each parameter's range, in the space's order."""
+    space = envs.param_space(env)
+    edges = [np.linspace(lo, hi, BINS + 1) for lo, hi in zip(space.low, space.high)]
+    return [(name, float(e[b]), float(e[b + 1])) for name, e in zip(space.names, edges) for b in range(BINS)]
+
+
+def returns_by_param(env: str, runs: list) -> list[float]:
+    """Per bin of ``param_bins``: the mean over seeds of each seed's mean return of its test episodes whose psi
+    falls in the bin (the last bin includes the range's top). E_test is one fixed set of environments, so every
+    method and seed is scored on the same episodes of each bin."""
+    names = envs.param_space(env).names
+    out = []
+    for name, lo, hi in param_bins(env):
+        j, top = names.index(name), hi >= float(envs.param_space(env).high[names.index(name)])
+        per_seed = []
+        for r in runs:
+            x = [float(e["return"]) for e in r["test_episodes"] if lo <= e["params"][j] < hi or (top and e["params"][j] == hi)]
+            if x:
+                per_seed.append(float(np.mean(x)))
+        out.append(_mean(per_seed))
     return out
 
 
@@ -374,6 +404,28 @@ def ci_table(env: str, s: dict, n_boot: int, boot_seed: int):
         ci = f"[{fmt(row['ci_low'])}, {fmt(row['ci_high'])}]" if math.isfinite(row["ci_low"]) else "n/a"
         rows.append([row_label(row), str(len(row["seeds"])), str(row["episodes"]), fmt(row["iqm"]), ci])
     return caption, header, rows, None
+
+
+def by_param_table(env: str, s: dict):
+    space = envs.param_space(env)
+    ranges = ", ".join(f"{n} [{lo:g}, {hi:g}]" for n, lo, hi in zip(space.names, space.low, space.high))
+    caption = (
+        f"{ENV_TITLES.get(env, env)}: test return by parameter. Each parameter's range is cut into {BINS} equal parts; "
+        "a cell is the mean over seeds of each seed's mean return of the test episodes whose parameter lies in that "
+        f"part, whatever the other parameters. Ranges: {ranges}. E_test is one fixed set of environments, so each "
+        f"column holds the same episodes for every method. {episodes_note(s)}."
+    )
+    bins = param_bins(env)
+    header = [
+        "method",
+        *(f"{n} [{lo:.3g}, {hi:.3g}{']' if (k + 1) % BINS == 0 else ')'}" for k, (n, lo, hi) in enumerate(bins)),
+    ]
+    rows, first_ablation = [], None
+    for row in s["rows"]:
+        if row["method"] in ABLATIONS and first_ablation is None:
+            first_ablation = len(rows)
+        rows.append([row_label(row), *(fmt(v) for v in row["by_param"])])
+    return caption, header, rows, first_ablation
 
 
 def paper_table(env: str, s: dict):
@@ -623,6 +675,7 @@ def generate(args, out: Path, envs_wanted, methods, seeds) -> int:
             f"table_{env}": main_table(env, s),
             f"per_seed_{env}": per_seed_table(env, s),
             f"iqm_ci_{env}": ci_table(env, s, args.bootstrap, args.bootstrap_seed),
+            f"by_param_{env}": by_param_table(env, s),
         }
         for name, (caption, header, rows, first_ablation) in tables.items():
             md = markdown(caption, header, rows, first_ablation)

@@ -1,6 +1,7 @@
 """experiments/report.py on synthetic results.json files with known numbers; experiments/sweep.py on a tiny grid."""
 
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -216,6 +217,26 @@ def _info(key, value):
     info = PngImagePlugin.PngInfo()
     info.add_text(key, value)
     return info
+
+
+def test_returns_by_param_bins():
+    # walker f in [2, 3] in thirds; the top of the range belongs to the last bin, an edge to the bin above it
+    edge = 2.0 + 1.0 / 3.0
+    ep = lambda ret, f, rho: {"return": ret, "params": [f, rho, 0.0]}  # noqa: E731
+    seed_a = {"test_episodes": [ep(10.0, 2.0, 0.0), ep(20.0, edge, 0.0), ep(30.0, 3.0, 0.2), ep(50.0, 2.9, 0.2)]}
+    seed_b = {"test_episodes": [ep(100.0, 2.1, 0.1)]}
+    got = report.returns_by_param("walker", [seed_a, seed_b])
+    assert [(n, round(lo, 4)) for n, lo, _ in report.param_bins("walker")][:4] == [
+        ("f", 2.0),
+        ("f", 2.3333),
+        ("f", 2.6667),
+        ("rho", 0.0),
+    ]
+    f_bins, rho_bins, s_bins = got[0:3], got[3:6], got[6:9]
+    assert f_bins[0] == pytest.approx((10.0 + 100.0) / 2)  # mean over seeds of the per-seed means
+    assert f_bins[1] == 20.0 and f_bins[2] == 40.0  # only seed a has episodes there
+    assert rho_bins == [pytest.approx(15.0), 100.0, 40.0]
+    assert s_bins[0] == pytest.approx((27.5 + 100.0) / 2) and all(math.isnan(v) for v in s_bins[1:])
 
 
 def test_bootstrap_matches_iqm():
