@@ -16,7 +16,8 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
   where on the test set a method fails;
 * ``iqm_ci_<env>.md`` / ``.tex`` / ``.png``: the IQM of each method with a 95% stratified-bootstrap confidence
   interval (seeds resampled, then the episodes within each seed);
-* ``eval_curves_<env>.png``: E_eval return during training, mean ± 1 SEM over seeds (paper figure 4);
+* ``eval_curves_<env>.png``: E_eval return during training: every method's mean over seeds, smoothed (paper figure
+  4), and one panel per method with the mean ± 1 SEM over seeds and each seed (its appendix figures);
 * ``curriculum_<env>.png``: the curriculum's bounds (upper/lower) or distribution means per method and
   parameter over training, mean over seeds (paper figure 5);
 * ``summary.json``: the numbers of the tables, and the git commit of every run.
@@ -499,25 +500,54 @@ def _pyplot():
     return plt
 
 
+SMOOTH = 5  # evaluations in the moving average of the overlay panel (5 x 10k steps)
+
+
+def _moving_average(y: np.ndarray, k: int) -> np.ndarray:
+    """Trailing mean over the last k points (fewer at the start), so a curve is never shifted ahead of its data."""
+    c = np.cumsum(np.insert(y, 0, 0.0))
+    lo = np.maximum(np.arange(y.size) + 1 - k, 0)  # window [lo, i] of point i
+    return (c[1:] - c[lo]) / (np.arange(y.size) + 1 - lo)
+
+
 def plot_eval_curves(env: str, s: dict, grid: dict, path: Path) -> None:
+    """Top: every method's mean over seeds, smoothed (the paper's figure 4). Below: one panel per method with the
+    unsmoothed mean ± 1 SEM over seeds and each seed thin (its appendix figures), on a shared y axis."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(8, 5))
+    rows = [r for r in s["rows"] if r["seeds"]]
+    cols = min(5, max(1, len(rows)))
+    grid_rows = math.ceil(len(rows) / cols)
+    fig = plt.figure(figsize=(3.2 * cols, 4.2 + 2.4 * grid_rows), layout="constrained")
+    spec = fig.add_gridspec(1 + grid_rows, cols, height_ratios=[1.8] + [1.0] * grid_rows)
+    top = fig.add_subplot(spec[0, :])
     colors = plt.get_cmap("tab10")
-    for i, row in enumerate(s["rows"]):
+    panels = []
+    for i, row in enumerate(rows):
         curves = [{int(st): float(m) for st, m, _ in grid[env][row["method"]][seed]["eval_curve"]} for seed in row["seeds"]]
         steps, mean, sem, _ = curve_stats([c for c in curves if c])
         if steps.size == 0:
             continue
         color = colors(i % 10)
-        ax.plot(steps, mean, color=color, label=f"{row_label(row)}")
-        ax.fill_between(steps, mean - sem, mean + sem, color=color, alpha=0.2, linewidth=0)
-    ax.set_xlabel("training steps")
-    ax.set_ylabel("mean E_eval return")
-    ax.set_title(f"{ENV_TITLES.get(env, env)}: evaluation during training (mean ± 1 SEM over seeds)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+        top.plot(steps, _moving_average(mean, SMOOTH), color=color, label=row_label(row), linewidth=1.4)
+        ax = fig.add_subplot(spec[1 + i // cols, i % cols], sharey=panels[0] if panels else None)
+        panels.append(ax)
+        for c in curves:
+            ax.plot(list(c), list(c.values()), color=color, linewidth=0.4, alpha=0.45)
+        ax.plot(steps, mean, color=color, linewidth=1.2)
+        ax.fill_between(steps, mean - sem, mean + sem, color=color, alpha=0.25, linewidth=0)
+        ax.set_title(row_label(row), fontsize=9)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+        if i // cols == grid_rows - 1:
+            ax.set_xlabel("training steps", fontsize=8)
+    top.set_xlabel("training steps")
+    top.set_ylabel("mean E_eval return")
+    top.set_title(f"mean over seeds, trailing average of {SMOOTH} evaluations ({SMOOTH * 10}k steps)", fontsize=10)
+    top.grid(alpha=0.3)
+    top.legend(fontsize=8, ncol=2)
+    title = "evaluation during training; panels: mean ± 1 SEM over seeds (unsmoothed), each seed thin"
+    fig.suptitle(f"{ENV_TITLES.get(env, env)}: {title}", fontsize=11)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 

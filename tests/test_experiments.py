@@ -239,6 +239,13 @@ def test_returns_by_param_bins():
     assert s_bins[0] == pytest.approx((27.5 + 100.0) / 2) and all(math.isnan(v) for v in s_bins[1:])
 
 
+def test_moving_average_is_trailing():
+    y = np.array([1.0, 5.0, 3.0, 9.0, 0.0, 4.0])
+    naive = [np.mean(y[max(0, i - 2) : i + 1]) for i in range(y.size)]  # the point and the 2 before it
+    assert report._moving_average(y, 3) == pytest.approx(naive)
+    assert report._moving_average(y, 1) == pytest.approx(y)
+
+
 def test_bootstrap_matches_iqm():
     rng = np.random.default_rng(1)
     seeds = [rng.normal(m, 5.0, size=40) for m in (0.0, 3.0, 6.0)]
