@@ -246,6 +246,57 @@ def test_moving_average_is_trailing():
     assert report._moving_average(y, 1) == pytest.approx(y)
 
 
+def test_report_carracing(tmp_path):
+    # the headline pair: Reparam-M and Vanilla, one seed each, with CarRacing's metrics and curriculum keys
+    def run(method, rets, bounds):
+        records = [
+            {
+                "return": r,
+                "length": 1000,
+                "params": [(0.31, 0.5, 0.6, 0.71)[k], (0.05, 0.13)[k % 2]],
+                "seed": k,
+                "collisions": k,
+                "obstacles_encountered": 4,
+                "tiles_visited": 200 + k,
+                "tiles_total": 250,
+                "grass_ratio": 0.1 * k,
+            }
+            for k, r in enumerate(rets)
+        ]
+        envs.write_results(
+            tmp_path / "runs" / f"carracing__{method}__3" / "results.json",
+            args={"total_timesteps": 2000, "seed": 3},
+            env="carracing",
+            method=method,
+            seed=3,
+            train_time_s=7200.0,
+            eval_curve=[(1000, 100.0, 5.0), (2000, 300.0, 5.0)],
+            curriculum_curve=[(st, {"upper_kappa": k, "upper_p": q}) for st, k, q in bounds],
+            best_step=2000,
+            test=envs.aggregate(records, "carracing"),
+            test_episodes=records,
+            commit="synthet",
+        )
+
+    run("reparam-m", [700.0, 600.0, 500.0, 400.0], [(1000, 0.32, 0.051), (2000, 0.40, 0.07)])
+    run("vanilla", [600.0, 300.0, 200.0, 100.0], [(1000, 0.31, 0.05), (2000, 0.31, 0.05)])
+    out = tmp_path / "out"
+    summary = run_report(tmp_path / "runs", out, "--methods", "reparam-m,vanilla", "--seeds", "3")
+    rows = {r["method"]: r for r in summary["envs"]["carracing"]["rows"]}
+    assert rows["reparam-m"]["mean"] == 550.0 and rows["vanilla"]["mean"] == 300.0
+    assert rows["reparam-m"]["metrics"]["collisions"] == 1.5 and rows["reparam-m"]["metrics"]["collision_ratio"] == 6 / 16
+    # kappa thirds [0.31, 0.443), [0.443, 0.577), [0.577, 0.71]: episode 0 | 1 | 2, 3 (the top included); p: 0, 2 | - | 1, 3
+    assert rows["vanilla"]["by_param"][:3] == [600.0, 300.0, 150.0]
+    assert rows["vanilla"]["by_param"][3] == 400.0 and rows["vanilla"]["by_param"][4] is None  # NaN in summary.json
+    assert rows["vanilla"]["by_param"][5] == 200.0
+    assert md_row(out / "paper_carracing.md", "Reparam-M")[1] == f"550 ± {np.std([700, 600, 500, 400]):.0f} / 650 ± 134"
+    assert md_row(out / "paper_carracing.md", "Vanilla")[-1].startswith("2.00 / 3.8")  # hours, as the paper gives them
+    assert md_row(out / "by_param_carracing.md", "Reparam-M")[1:4] == ["700.0", "600.0", "450.0"]
+    grid = report.load_runs(tmp_path / "runs", [])
+    assert report.curriculum_keys("carracing", summary["envs"]["carracing"], grid) == {"reparam-m": ["upper_"]}
+    assert (out / "curriculum_carracing.png").stat().st_size > 1000
+
+
 def test_bootstrap_matches_iqm():
     rng = np.random.default_rng(1)
     seeds = [rng.normal(m, 5.0, size=40) for m in (0.0, 3.0, 6.0)]
