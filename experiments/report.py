@@ -246,27 +246,28 @@ def method_stats(env: str, method: str, by_seed: dict, expected_seeds: list, n_b
 BINS = 3  # the test return by parameter: thirds of each parameter's range
 
 
-def param_bins(env: str) -> list[tuple[str, float, float]]:
-    """(parameter, low, high) of every bin: BINS equal parts of each parameter's range, in the space's order."""
+def param_bins(env: str) -> list[tuple[int, str, float, float, bool]]:
+    """(parameter index, name, low, high, closed) of every bin: BINS equal parts of each parameter's range, in the
+    space's order; a bin is [low, high), the last of a parameter [low, high] (closed), to hold the range's top."""
     space = envs.param_space(env)
-    edges = [np.linspace(lo, hi, BINS + 1) for lo, hi in zip(space.low, space.high)]
-    return [(name, float(e[b]), float(e[b + 1])) for name, e in zip(space.names, edges) for b in range(BINS)]
+    bins = []
+    for j, (name, lo, hi) in enumerate(zip(space.names, space.low, space.high)):
+        edges = np.linspace(lo, hi, BINS + 1)
+        bins += [(j, name, float(edges[b]), float(edges[b + 1]), b == BINS - 1) for b in range(BINS)]
+    return bins
 
 
 def returns_by_param(env: str, runs: list) -> list[float]:
     """Per bin of ``param_bins``: the mean over seeds of each seed's mean return of its test episodes whose psi
-    falls in the bin (the last bin includes the range's top). E_test is one fixed set of environments, so every
-    method and seed is scored on the same episodes of each bin."""
-    names = envs.param_space(env).names
+    falls in the bin. E_test is one fixed set of environments, so every method and seed is scored on the same
+    episodes of each bin."""
     out = []
-    for name, lo, hi in param_bins(env):
-        j, top = names.index(name), hi >= float(envs.param_space(env).high[names.index(name)])
-        per_seed = []
-        for r in runs:
-            x = [float(e["return"]) for e in r["test_episodes"] if lo <= e["params"][j] < hi or (top and e["params"][j] == hi)]
-            if x:
-                per_seed.append(float(np.mean(x)))
-        out.append(_mean(per_seed))
+    for j, _, lo, hi, closed in param_bins(env):
+        per_seed = [
+            [float(e["return"]) for e in r["test_episodes"] if lo <= e["params"][j] < hi or (closed and e["params"][j] == hi)]
+            for r in runs
+        ]
+        out.append(_mean(np.mean(x) for x in per_seed if x))
     return out
 
 
@@ -337,6 +338,11 @@ def pm(mean, std, spec: str = "{:.1f}") -> str:
     return spec.format(mean) + (f" ± {spec.format(std)}" if std is not None and math.isfinite(std) else "")
 
 
+def first_ablation(s: dict) -> int | None:
+    """Index of the first ablation among the rows (one table row per method), where the "ablations" line goes."""
+    return next((i for i, row in enumerate(s["rows"]) if row["method"] in ABLATIONS), None)
+
+
 def row_label(row: dict) -> str:
     if not row["seeds"]:
         return f"{row['label']} (no runs, 0/{row['n_expected']} seeds)"
@@ -363,14 +369,12 @@ def main_table(env: str, s: dict):
     )
     header = ["method", "training time (min)", "reward (mean ± std over seeds)", "episode std"]
     header += [title for _, title, _ in METRICS.get(env, [])]
-    rows, first_ablation = [], None
+    rows = []
     for row in s["rows"]:
-        if row["method"] in ABLATIONS and first_ablation is None:
-            first_ablation = len(rows)
         cells = [row_label(row), fmt(row["train_time_min"], "{:.2f}"), pm(row["mean"], row["std"]), fmt(row["episode_std"])]
         cells += [fmt(row["metrics"].get(key), spec) for key, _, spec in METRICS.get(env, [])]
         rows.append(cells)
-    return caption, header, rows, first_ablation
+    return caption, header, rows, first_ablation(s)
 
 
 def per_seed_table(env: str, s: dict):
@@ -416,17 +420,11 @@ def by_param_table(env: str, s: dict):
         f"part, whatever the other parameters. Ranges: {ranges}. E_test is one fixed set of environments, so each "
         f"column holds the same episodes for every method. {episodes_note(s)}."
     )
-    bins = param_bins(env)
-    header = [
-        "method",
-        *(f"{n} [{lo:.3g}, {hi:.3g}{']' if (k + 1) % BINS == 0 else ')'}" for k, (n, lo, hi) in enumerate(bins)),
-    ]
-    rows, first_ablation = [], None
+    header = ["method", *(f"{n} [{lo:.3g}, {hi:.3g}{']' if closed else ')'}" for _, n, lo, hi, closed in param_bins(env))]
+    rows = []
     for row in s["rows"]:
-        if row["method"] in ABLATIONS and first_ablation is None:
-            first_ablation = len(rows)
         rows.append([row_label(row), *(fmt(v) for v in row["by_param"])])
-    return caption, header, rows, first_ablation
+    return caption, header, rows, first_ablation(s)
 
 
 def paper_table(env: str, s: dict):
@@ -442,10 +440,8 @@ def paper_table(env: str, s: dict):
         f"covered'; our metrics are defined in docs/envs.md. {episodes_note(s)}."
     )
     header = ["method", "reward", "IQM [95% CI]", *(title for _, title, _ in METRICS[env]), f"training time ({unit})"]
-    rows, first_ablation = [], None
+    rows = []
     for row in s["rows"]:
-        if row["method"] in ABLATIONS and first_ablation is None:
-            first_ablation = len(rows)
         paper = PAPER[env].get(row["method"])
         ours_time = row["train_time_min"] / (60 if unit == "h" else 1)
         ci = f" [{fmt(row['ci_low'], '{:.0f}')}, {fmt(row['ci_high'], '{:.0f}')}]" if math.isfinite(row["ci_low"]) else ""
@@ -459,7 +455,7 @@ def paper_table(env: str, s: dict):
             cells.append(both(fmt(row["metrics"].get(key), spec), paper and paper[4 + k], spec))
         cells.append(both(fmt(ours_time, "{:.2f}"), paper and paper[0], "{:.2f}"))
         rows.append(cells)
-    return caption, header, rows, first_ablation
+    return caption, header, rows, first_ablation(s)
 
 
 def markdown(caption: str, header: list, rows: list, first_ablation) -> str:

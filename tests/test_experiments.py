@@ -226,7 +226,7 @@ def test_returns_by_param_bins():
     seed_a = {"test_episodes": [ep(10.0, 2.0, 0.0), ep(20.0, edge, 0.0), ep(30.0, 3.0, 0.2), ep(50.0, 2.9, 0.2)]}
     seed_b = {"test_episodes": [ep(100.0, 2.1, 0.1)]}
     got = report.returns_by_param("walker", [seed_a, seed_b])
-    assert [(n, round(lo, 4)) for n, lo, _ in report.param_bins("walker")][:4] == [
+    assert [(n, round(lo, 4)) for _, n, lo, _, _ in report.param_bins("walker")][:4] == [
         ("f", 2.0),
         ("f", 2.3333),
         ("f", 2.6667),
