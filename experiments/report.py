@@ -14,6 +14,8 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
   their average;
 * ``by_param_<env>.md`` / ``.tex``: the test return by parameter (each parameter's range in thirds), which shows
   where on the test set a method fails;
+* ``orderings_<env>.md`` / ``.tex``: which of the paper's orderings hold here: every method's reward minus the
+  paper's best method's and minus Vanilla's, with a bootstrap CI, beside the paper's difference;
 * ``iqm_ci_<env>.md`` / ``.tex`` / ``.png``: the IQM of each method with a 95% stratified-bootstrap confidence
   interval (seeds resampled, then the episodes within each seed);
 * ``eval_curves_<env>.png``: E_eval return during training: every method's mean over seeds, smoothed (paper figure
@@ -165,27 +167,52 @@ def _iqm_rows(x: np.ndarray) -> np.ndarray:
     return x[:, k : x.shape[1] - k].mean(axis=1)
 
 
-def bootstrap_iqm(per_seed_returns: list[np.ndarray], n_boot: int = 2000, rng=None, level: float = 0.95):
-    """Point estimate and percentile CI of the mean over seeds of the per-seed IQM, by a stratified bootstrap.
+def _bootstrap_draws(seeds: list[np.ndarray], row_stat, n_boot: int, rng) -> np.ndarray:
+    """``n_boot`` stratified-bootstrap draws of the mean over seeds of ``row_stat`` (a per-row statistic).
 
     Each resample draws as many seeds as there are, with replacement, and for each drawn seed (independently,
-    also when a seed is drawn twice) its episodes with replacement; the statistic is the mean of the drawn
-    seeds' IQMs. Returns ``(iqm, low, high)``.
+    also when a seed is drawn twice) its episodes with replacement; its statistic is the mean over the drawn
+    seeds of ``row_stat`` of their resampled episodes.
     """
-    rng = np.random.default_rng(0) if rng is None else rng
-    seeds = [np.asarray(x, dtype=np.float64) for x in per_seed_returns]
-    if not seeds or any(x.size == 0 for x in seeds):
-        raise ValueError("bootstrap_iqm needs at least one seed, each with at least one episode")
-    point = float(np.mean([envs.iqm(x) for x in seeds]))
     n = len(seeds)
     pick = rng.integers(0, n, size=(n_boot, n))  # which seed fills each slot of each resample
     total = np.zeros(n_boot)
     for s, x in enumerate(seeds):
         rows, _ = np.nonzero(pick == s)
         if rows.size:
-            boot = _iqm_rows(x[rng.integers(0, x.size, size=(rows.size, x.size))])  # one episode resample per slot
+            boot = row_stat(x[rng.integers(0, x.size, size=(rows.size, x.size))])  # one episode resample per slot
             total += np.bincount(rows, weights=boot, minlength=n_boot)
-    stats = total / n
+    return total / n
+
+
+def _as_seeds(per_seed_returns: list, what: str) -> list[np.ndarray]:
+    seeds = [np.asarray(x, dtype=np.float64) for x in per_seed_returns]
+    if not seeds or any(x.size == 0 for x in seeds):
+        raise ValueError(f"{what} needs at least one seed, each with at least one episode")
+    return seeds
+
+
+def bootstrap_iqm(per_seed_returns: list[np.ndarray], n_boot: int = 2000, rng=None, level: float = 0.95):
+    """Point estimate and percentile CI of the mean over seeds of the per-seed IQM, by a stratified bootstrap
+    (``_bootstrap_draws``). Returns ``(iqm, low, high)``."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    seeds = _as_seeds(per_seed_returns, "bootstrap_iqm")
+    point = float(np.mean([envs.iqm(x) for x in seeds]))
+    stats = _bootstrap_draws(seeds, _iqm_rows, n_boot, rng)
+    alpha = (1.0 - level) / 2.0
+    low, high = np.quantile(stats, [alpha, 1.0 - alpha])
+    return point, float(low), float(high)
+
+
+def bootstrap_difference(a: list[np.ndarray], b: list[np.ndarray], n_boot: int = 2000, rng=None, level: float = 0.95):
+    """Point estimate and percentile CI of reward(a) - reward(b), the reward being the mean over seeds of each
+    seed's mean test return (the tables' reward); the two methods' runs are resampled independently, each by the
+    stratified bootstrap of ``_bootstrap_draws``. Returns ``(difference, low, high)``."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    a, b = _as_seeds(a, "bootstrap_difference"), _as_seeds(b, "bootstrap_difference")
+    point = float(np.mean([x.mean() for x in a]) - np.mean([x.mean() for x in b]))
+    row_mean = lambda x: x.mean(axis=1)  # noqa: E731
+    stats = _bootstrap_draws(a, row_mean, n_boot, rng) - _bootstrap_draws(b, row_mean, n_boot, rng)
     alpha = (1.0 - level) / 2.0
     low, high = np.quantile(stats, [alpha, 1.0 - alpha])
     return point, float(low), float(high)
@@ -271,6 +298,50 @@ def returns_by_param(env: str, runs: list) -> list[float]:
     return out
 
 
+def paper_best(env: str, methods) -> str | None:
+    """The method with the highest reward in the paper's table, among ``methods``: the paper's headline."""
+    return max((m for m in methods if m in PAPER.get(env, {})), key=lambda m: PAPER[env][m][1], default=None)
+
+
+def ordering(low: float, high: float, paper: float | None) -> str:
+    """How our CI of a difference of rewards meets the paper's difference: "holds" (our CI excludes 0, on the
+    paper's side), "reversed" (excludes 0, on the other side) or "within noise" (our CI holds 0)."""
+    if low <= 0.0 <= high:
+        return "within noise"
+    if paper is None or paper == 0:
+        return "ours higher" if low > 0 else "ours lower"
+    return "holds" if (low > 0) == (paper > 0) else "reversed"
+
+
+def comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, boot_seed: int) -> dict:
+    """``{reference: {method: {diff, low, high, paper, ordering, paper_in_ci}}}``: every method's reward minus the
+    reference's, with a bootstrap CI, against the paper's difference; references: the paper's best method, Vanilla."""
+    returns = {}
+    for m in methods:
+        per_seed = [[float(e["return"]) for e in found[m][s]["test_episodes"]] for s in seeds if s in found.get(m, {})]
+        returns[m] = [np.array(x) for x in per_seed if x]
+    references = [r for r in dict.fromkeys((paper_best(env, methods), "vanilla")) if r in methods and returns[r]]
+    out = {}
+    for ref in references:
+        out[ref] = {}
+        for m in methods:
+            if m == ref or not returns[m]:
+                continue
+            rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{m}-{ref}".encode()]))
+            diff, low, high = bootstrap_difference(returns[m], returns[ref], n_boot=n_boot, rng=rng)
+            paper = PAPER.get(env, {})
+            theirs = paper[m][1] - paper[ref][1] if m in paper and ref in paper else None
+            out[ref][m] = {
+                "diff": diff,
+                "low": low,
+                "high": high,
+                "paper": theirs,
+                "ordering": ordering(low, high, theirs),
+                "paper_in_ci": None if theirs is None else bool(low <= theirs <= high),
+            }
+    return out
+
+
 def curve_stats(curves: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per step (union over seeds): mean, SEM (ddof 1; 0 with one seed) and number of seeds, of ``{step: value}``."""
     steps = np.array(sorted(set().union(*curves))) if curves else np.array([])
@@ -324,6 +395,7 @@ def build(grid: dict, envs_wanted, methods_wanted, seeds_wanted, n_boot: int, bo
             warnings.append(f"{env}: some runs were made with uncommitted changes (see the commits line)")
         summary[env] = {"methods": methods, "seeds": seeds, "test_episodes": test_n, "total_timesteps": steps, "rows": rows}
         summary[env]["commits"] = commits
+        summary[env]["comparisons"] = comparisons(env, methods, found, seeds, n_boot, boot_seed)
     return summary
 
 
@@ -454,6 +526,40 @@ def paper_table(env: str, s: dict):
         for k, (key, _, spec) in enumerate(METRICS[env]):
             cells.append(both(fmt(row["metrics"].get(key), spec), paper and paper[4 + k], spec))
         cells.append(both(fmt(ours_time, "{:.2f}"), paper and paper[0], "{:.2f}"))
+        rows.append(cells)
+    return caption, header, rows, first_ablation(s)
+
+
+def orderings_table(env: str, s: dict, n_boot: int, boot_seed: int):
+    """The paper's orderings against ours: each method's reward minus the paper's best method's, and minus Vanilla's."""
+    refs = list(s["comparisons"])
+    caption = (
+        f"{ENV_TITLES.get(env, env)}: which of the paper's orderings hold here. Δ: the row's reward minus the "
+        "reference's (reward: the mean over seeds of each seed's mean test return, as in the tables) with a 95% "
+        f"bootstrap CI ({n_boot} resamples, generator seed {boot_seed}; each method's seeds, then the episodes within "
+        "each seed, resampled independently); paper: the same difference in the paper's table. Ordering: holds, our "
+        "CI excludes 0 on the paper's side; reversed, it excludes 0 on the other side; within noise, it holds 0. "
+        "Paper in CI: whether the paper's difference lies inside our CI (no: ours differs from the paper's by more "
+        "than our noise; the paper gives no interval of its own). With few seeds the seed resampling is coarse, so "
+        f"the intervals are rough. References: {', '.join(label(r) for r in refs) or 'none found'}. {episodes_note(s)}."
+    )
+    header = ["method"]
+    for ref in refs:
+        header += [f"Δ vs {label(ref)} [95% CI]", "paper", "ordering", "paper in CI"]
+    rows = []
+    for row in s["rows"]:
+        cells = [row_label(row)]
+        for ref in refs:
+            c = s["comparisons"][ref].get(row["method"])
+            if c is None:
+                cells += ["—"] * 4
+                continue
+            cells += [
+                f"{c['diff']:+.0f} [{c['low']:+.0f}, {c['high']:+.0f}]",
+                "n/a" if c["paper"] is None else f"{c['paper']:+.0f}",
+                c["ordering"],
+                {None: "n/a", True: "yes", False: "no"}[c["paper_in_ci"]],
+            ]
         rows.append(cells)
     return caption, header, rows, first_ablation(s)
 
@@ -702,6 +808,7 @@ def generate(args, out: Path, envs_wanted, methods, seeds) -> int:
             f"per_seed_{env}": per_seed_table(env, s),
             f"iqm_ci_{env}": ci_table(env, s, args.bootstrap, args.bootstrap_seed),
             f"by_param_{env}": by_param_table(env, s),
+            f"orderings_{env}": orderings_table(env, s, args.bootstrap, args.bootstrap_seed),
         }
         for name, (caption, header, rows, first_ablation) in tables.items():
             md = markdown(caption, header, rows, first_ablation)

@@ -308,6 +308,37 @@ def test_bootstrap_matches_iqm():
     assert report._iqm_rows(np.stack(seeds))[1] == pytest.approx(envs.iqm(seeds[1]))
 
 
+def test_bootstrap_difference_and_ordering():
+    rng = np.random.default_rng(2)
+    a = [rng.normal(m, 5.0, size=50) for m in (10.0, 12.0)]
+    b = [rng.normal(m, 5.0, size=50) for m in (0.0, 1.0, 2.0)]
+    diff, low, high = report.bootstrap_difference(a, b, n_boot=400, rng=np.random.default_rng(0))
+    assert diff == pytest.approx(np.mean([x.mean() for x in a]) - np.mean([x.mean() for x in b]))
+    assert 0 < low < diff < high  # clearly apart: the interval excludes 0
+    same, low, high = report.bootstrap_difference(b, b, n_boot=400, rng=np.random.default_rng(0))
+    assert same == 0.0 and low < 0 < high
+    assert report.ordering(1.0, 2.0, 5.0) == "holds" and report.ordering(-2.0, -1.0, -5.0) == "holds"
+    assert report.ordering(1.0, 2.0, -5.0) == "reversed" and report.ordering(-1.0, 2.0, 5.0) == "within noise"
+    assert report.ordering(1.0, 2.0, None) == "ours higher"
+    assert report.paper_best("walker", ["vanilla", "random", "reparam"]) == "reparam"
+    assert report.paper_best("carracing", report.PAPER["carracing"]) == "reparam-m"
+    with pytest.raises(ValueError, match="at least one seed"):
+        report.bootstrap_difference([], b)
+
+
+def test_report_orderings_table(synthetic, tmp_path):
+    summary = run_report(synthetic, tmp_path, "--no-figures")
+    comp = summary["envs"]["walker"]["comparisons"]
+    assert list(comp) == ["reparam", "vanilla"]  # the paper's best walker method, then Vanilla
+    van = comp["reparam"]["vanilla"]  # Vanilla's reward -151.25 minus Reparam's 153.75; the paper: 90 - 127
+    assert van["diff"] == pytest.approx(-305.0) and van["paper"] == -37
+    assert van["ordering"] == "holds" and van["paper_in_ci"] is False and van["high"] < 0
+    assert comp["vanilla"]["reparam"]["diff"] == pytest.approx(305.0)
+    assert md_row(tmp_path / "orderings_walker.md", "Vanilla (2/3 seeds)")[2:9] == ["-37", "holds", "no", "—", "—", "—", "—"]
+    cells = md_row(tmp_path / "orderings_walker.md", "Reparam")
+    assert cells[1:5] == ["—"] * 4 and cells[5].startswith("+305 [") and cells[6:9] == ["+37", "holds", "no"]
+
+
 def test_report_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         report.main([str(tmp_path), "--out", str(tmp_path / "o"), "--methods", "reparam,nope"])
