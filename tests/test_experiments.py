@@ -539,6 +539,59 @@ def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
         assert needle in err and err.count("\n") == 1, (argv, err)
 
 
+# -- psi_probe ----------------------------------------------------------------------------------------------------
+def test_psi_probe_shows_the_policy_a_clipped_psi_and_leaves_the_env_alone(tiny_checkpoint, tmp_path, capsys):
+    import torch
+
+    probe = load_script(ROOT / "experiments" / "psi_probe.py")
+    seen = []
+
+    class Recorder:  # an agent that records the psi it is shown
+        def act(self, x, psi):
+            seen.append(psi.numpy().copy())
+            return torch.zeros((x.shape[0], 4))
+
+    space = envs.param_space("walker")
+    policy = probe.probed_policy(Recorder(), "walker", probe.parse_overrides(["f=2.0:2.1"], ["s=0.005"], space))
+    obs = {"state": np.zeros((2, 24), np.float32), "params": np.array([[2.9, 0.1, 0.0], [2.05, 0.2, 0.01]], np.float32)}
+    policy(obs)
+    assert np.allclose(seen[0], [[2.1, 0.1, 0.005], [2.05, 0.2, 0.005]])  # f clipped, s set, rho untouched
+    assert obs["params"][0, 0] == np.float32(2.9)  # the caller's observation is not changed
+
+    # a real checkpoint: a clip that holds the whole range changes nothing; a set psi changes the episodes,
+    # whose records keep the env's true psi
+    results = tiny_checkpoint.parent / "results.json"
+    run = [str(tiny_checkpoint), "--episodes", "3", "--max-episode-steps", "50", "--eval-envs", "1"]  # as the run tested
+    out = tmp_path / "same.json"
+    assert probe.main([*run, "--clip", "f=0:10", "--out", str(out)]) == 0
+    same = json.loads(out.read_text())
+    assert same["episodes_records"]["as_trained"] == same["episodes_records"]["probed"]
+    assert same["probe"] == {"f": [0.0, 10.0]} and same["summary"]["probed"]["mean"] == same["summary"]["as_trained"]["mean"]
+    first = envs.read_results(results)["test_episodes"][0]
+    assert same["episodes_records"]["as_trained"][0]["return"] == first["return"]  # the run's own test episode
+    out = tmp_path / "set.json"
+    assert probe.main([*run, "--set", "f=9.5", "--set", "rho=0.9", "--out", str(out)]) == 0
+    probed = json.loads(out.read_text())["episodes_records"]
+    assert [r["return"] for r in probed["probed"]] != [r["return"] for r in probed["as_trained"]]
+    assert [r["params"] for r in probed["probed"]] == [list(map(float, psi)) for psi, _ in envs.test_set("walker")[:3]]
+    text = capsys.readouterr().out
+    assert "probed: the policy sees f in [9.5, 9.5], rho in [0.9, 0.9]" in text and "f [2.67, 3]" in text
+
+    # bad input: one clear line each
+    for argv, needle in (
+        ([str(tiny_checkpoint)], "give at least one --clip NAME=LO:HI or --set NAME=VALUE"),
+        ([str(tiny_checkpoint), "--clip", "g=1:2"], "expected NAME=LO:HI with NAME in"),
+        ([str(tiny_checkpoint), "--clip", "f=3:2"], "need finite LO <= HI"),
+        ([str(tiny_checkpoint), "--clip", "f=2"], "cannot read '2' as LO:HI"),
+        ([str(tiny_checkpoint), "--set", "f=2", "--clip", "f=2:3"], "f is already probed"),
+        ([str(tiny_checkpoint), "--set", "f=2", "--episodes", "501"], "--episodes must be in [1, 500]"),
+        ([*run, "--set", "f=2", "--as-trained-from", str(results)], "its test episodes are not the first 3 E_test pairs"),
+    ):
+        assert probe.main(argv) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1, (argv, err)
+
+
 def test_sweep_status_reads_the_run_directories(tmp_path, capsys):
     import os
 
