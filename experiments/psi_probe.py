@@ -123,16 +123,12 @@ def main(argv: list[str] | None = None) -> int:
         num_envs = cli.eval_envs or envs.load_checkpoint(cli.checkpoint)["args"].get("eval_envs", 4)
         space = envs.param_space(name)
         overrides = parse_overrides(cli.clip, cli.set, space)
-    except envs.UsageError as e:
-        print(f"psi_probe.py: error: {e}", file=sys.stderr)
-        return 2
-    pairs = envs.test_set(name)[: cli.episodes]
-    run = dict(num_envs=num_envs, asynchronous=num_envs > 1, max_steps=cli.max_episode_steps, progress=True)
-    try:
+        pairs = envs.test_set(name)[: cli.episodes]
         trained = as_trained_from(cli.as_trained_from, name, pairs) if cli.as_trained_from else None
     except envs.UsageError as e:
         print(f"psi_probe.py: error: {e}", file=sys.stderr)
         return 2
+    run = dict(num_envs=num_envs, asynchronous=num_envs > 1, max_steps=cli.max_episode_steps, progress=True)
     records = {
         "as_trained": trained or envs.evaluate_agent(agent, name, pairs, desc="as trained", **run),
         "probed": envs.evaluate(probed_policy(agent, name, overrides), name, pairs, desc="probed", **run),
@@ -151,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     if cli.out:
         probe = {space.names[j]: [lo, hi] for j, (lo, hi) in sorted(overrides.items())}
         doc = {"checkpoint": str(cli.checkpoint), "env": name, "episodes": len(pairs), "probe": probe, "summary": result}
+        doc["git_commit"] = envs.git_commit()
         doc["episodes_records"] = records
         Path(cli.out).parent.mkdir(parents=True, exist_ok=True)
         Path(cli.out).write_text(json.dumps(doc, indent=1) + "\n")

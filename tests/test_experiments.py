@@ -566,7 +566,11 @@ def test_psi_probe_shows_the_policy_a_clipped_psi_and_leaves_the_env_alone(tiny_
     assert probe.main([*run, "--clip", "f=0:10", "--out", str(out)]) == 0
     same = json.loads(out.read_text())
     assert same["episodes_records"]["as_trained"] == same["episodes_records"]["probed"]
-    assert same["probe"] == {"f": [0.0, 10.0]} and same["summary"]["probed"]["mean"] == same["summary"]["as_trained"]["mean"]
+    assert (
+        same["git_commit"] == envs.git_commit()
+        and same["probe"] == {"f": [0.0, 10.0]}
+        and same["summary"]["probed"]["mean"] == same["summary"]["as_trained"]["mean"]
+    )
     first = envs.read_results(results)["test_episodes"][0]
     assert same["episodes_records"]["as_trained"][0]["return"] == first["return"]  # the run's own test episode
     out = tmp_path / "set.json"
