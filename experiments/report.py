@@ -410,6 +410,12 @@ def pm(mean, std, spec: str = "{:.1f}") -> str:
     return spec.format(mean) + (f" ± {spec.format(std)}" if std is not None and math.isfinite(std) else "")
 
 
+def signed(value: float) -> str:
+    """A difference to the unit with its sign; one that rounds to zero is "0" (not "-0")."""
+    text = f"{value:+.0f}"
+    return "0" if text in ("+0", "-0") else text
+
+
 def first_ablation(s: dict) -> int | None:
     """Index of the first ablation among the rows (one table row per method), where the "ablations" line goes."""
     return next((i for i, row in enumerate(s["rows"]) if row["method"] in ABLATIONS), None)
@@ -555,8 +561,8 @@ def orderings_table(env: str, s: dict, n_boot: int, boot_seed: int):
                 cells += ["—"] * 4
                 continue
             cells += [
-                f"{c['diff']:+.0f} [{c['low']:+.0f}, {c['high']:+.0f}]",
-                "n/a" if c["paper"] is None else f"{c['paper']:+.0f}",
+                f"{signed(c['diff'])} [{signed(c['low'])}, {signed(c['high'])}]",
+                "n/a" if c["paper"] is None else signed(c["paper"]),
                 c["ordering"],
                 {None: "n/a", True: "yes", False: "no"}[c["paper_in_ci"]],
             ]

@@ -320,6 +320,7 @@ def test_bootstrap_difference_and_ordering():
     assert report.ordering(1.0, 2.0, 5.0) == "holds" and report.ordering(-2.0, -1.0, -5.0) == "holds"
     assert report.ordering(1.0, 2.0, -5.0) == "reversed" and report.ordering(-1.0, 2.0, 5.0) == "within noise"
     assert report.ordering(1.0, 2.0, None) == "ours higher"
+    assert [report.signed(v) for v in (-0.4, 0.3, 2.6, -12.5)] == ["0", "0", "+3", "-12"]
     assert report.paper_best("walker", ["vanilla", "random", "reparam"]) == "reparam"
     assert report.paper_best("carracing", report.PAPER["carracing"]) == "reparam-m"
     with pytest.raises(ValueError, match="at least one seed"):
