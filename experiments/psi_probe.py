@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 import numpy as np  # noqa: E402
 from play import load_agent  # noqa: E402
-from report import param_bins  # noqa: E402
+from report import bin_label, in_bin, param_bins  # noqa: E402
 
 import envs  # noqa: E402
 
@@ -92,7 +92,7 @@ def summary(name: str, records: list[dict]) -> dict:
     returns = np.array([r["return"] for r in records])
     out = {"mean": float(returns.mean()), "iqm": envs.iqm(returns), "bins": []}
     for j, pname, lo, hi, closed in param_bins(name):
-        inside = [r["return"] for r in records if lo <= r["params"][j] < hi or (closed and r["params"][j] == hi)]
+        inside = [r["return"] for r in records if in_bin(r["params"][j], lo, hi, closed)]
         out["bins"].append(
             {"param": pname, "low": lo, "high": hi, "n": len(inside), "mean": float(np.mean(inside)) if inside else None}
         )
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {k: summary(name, v) for k, v in records.items()}
     shown = ", ".join(f"{space.names[j]} in [{lo:g}, {hi:g}]" for j, (lo, hi) in sorted(overrides.items()))
     print(f"{cli.checkpoint}: {name}, {len(pairs)} E_test episodes; probed: the policy sees {shown}")
-    bins = [f"{pname} [{lo:.3g}, {hi:.3g}{']' if closed else ')'}" for _, pname, lo, hi, closed in param_bins(name)]
+    bins = [bin_label(pname, lo, hi, closed) for _, pname, lo, hi, closed in param_bins(name)]
     width = max(len(b) for b in bins)
     print(f"{'':{width}}  {'as trained':>10}  {'probed':>10}  {'episodes':>8}")
     print(f"{'mean':{width}}  {result['as_trained']['mean']:10.1f}  {result['probed']['mean']:10.1f}  {len(pairs):8d}")

@@ -185,6 +185,12 @@ def _bootstrap_draws(seeds: list[np.ndarray], row_stat, n_boot: int, rng) -> np.
     return total / n
 
 
+def _percentile_ci(stats: np.ndarray, level: float) -> tuple[float, float]:
+    alpha = (1.0 - level) / 2.0
+    low, high = np.quantile(stats, [alpha, 1.0 - alpha])
+    return float(low), float(high)
+
+
 def _as_seeds(per_seed_returns: list, what: str) -> list[np.ndarray]:
     seeds = [np.asarray(x, dtype=np.float64) for x in per_seed_returns]
     if not seeds or any(x.size == 0 for x in seeds):
@@ -198,10 +204,7 @@ def bootstrap_iqm(per_seed_returns: list[np.ndarray], n_boot: int = 2000, rng=No
     rng = np.random.default_rng(0) if rng is None else rng
     seeds = _as_seeds(per_seed_returns, "bootstrap_iqm")
     point = float(np.mean([envs.iqm(x) for x in seeds]))
-    stats = _bootstrap_draws(seeds, _iqm_rows, n_boot, rng)
-    alpha = (1.0 - level) / 2.0
-    low, high = np.quantile(stats, [alpha, 1.0 - alpha])
-    return point, float(low), float(high)
+    return (point, *_percentile_ci(_bootstrap_draws(seeds, _iqm_rows, n_boot, rng), level))
 
 
 def bootstrap_difference(a: list[np.ndarray], b: list[np.ndarray], n_boot: int = 2000, rng=None, level: float = 0.95):
@@ -213,9 +216,7 @@ def bootstrap_difference(a: list[np.ndarray], b: list[np.ndarray], n_boot: int =
     point = float(np.mean([x.mean() for x in a]) - np.mean([x.mean() for x in b]))
     row_mean = lambda x: x.mean(axis=1)  # noqa: E731
     stats = _bootstrap_draws(a, row_mean, n_boot, rng) - _bootstrap_draws(b, row_mean, n_boot, rng)
-    alpha = (1.0 - level) / 2.0
-    low, high = np.quantile(stats, [alpha, 1.0 - alpha])
-    return point, float(low), float(high)
+    return (point, *_percentile_ci(stats, level))
 
 
 def _mean(values) -> float:
@@ -227,6 +228,11 @@ def _std(values) -> float:
     """Sample standard deviation (ddof 1); NaN for fewer than two values."""
     values = [float(v) for v in values if v is not None]
     return float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
+
+
+def seed_returns(runs: list) -> list[np.ndarray]:
+    """Each run's test returns (an empty array for a run without test episodes)."""
+    return [np.array([float(e["return"]) for e in r["test_episodes"]]) for r in runs]
 
 
 def method_stats(env: str, method: str, by_seed: dict, expected_seeds: list, n_boot: int, boot_seed: int, warnings: list):
@@ -255,7 +261,7 @@ def method_stats(env: str, method: str, by_seed: dict, expected_seeds: list, n_b
         if runs and any(v is None for v in values):
             warnings.append(f"{env}/{method}: metric {key!r} missing in {sum(v is None for v in values)} of {len(runs)} runs")
         out["metrics"][key] = _mean(values)
-    episodes = [np.array([float(e["return"]) for e in r["test_episodes"]]) for r in runs]
+    episodes = seed_returns(runs)
     with_episodes = [x for x in episodes if x.size]
     if len(with_episodes) < len(episodes):
         lacking = len(episodes) - len(with_episodes)
@@ -284,16 +290,22 @@ def param_bins(env: str) -> list[tuple[int, str, float, float, bool]]:
     return bins
 
 
+def in_bin(value: float, low: float, high: float, closed: bool) -> bool:
+    """Whether a parameter value lies in a bin of ``param_bins``."""
+    return low <= value < high or (closed and value == high)
+
+
+def bin_label(name: str, low: float, high: float, closed: bool) -> str:
+    return f"{name} [{low:.3g}, {high:.3g}{']' if closed else ')'}"
+
+
 def returns_by_param(env: str, runs: list) -> list[float]:
     """Per bin of ``param_bins``: the mean over seeds of each seed's mean return of its test episodes whose psi
     falls in the bin. E_test is one fixed set of environments, so every method and seed is scored on the same
     episodes of each bin."""
     out = []
     for j, _, lo, hi, closed in param_bins(env):
-        per_seed = [
-            [float(e["return"]) for e in r["test_episodes"] if lo <= e["params"][j] < hi or (closed and e["params"][j] == hi)]
-            for r in runs
-        ]
+        per_seed = [[float(e["return"]) for e in r["test_episodes"] if in_bin(e["params"][j], lo, hi, closed)] for r in runs]
         out.append(_mean(np.mean(x) for x in per_seed if x))
     return out
 
@@ -318,8 +330,9 @@ def comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, 
     reference's, with a bootstrap CI, against the paper's difference; references: the paper's best method, Vanilla."""
     returns = {}
     for m in methods:
-        per_seed = [[float(e["return"]) for e in found[m][s]["test_episodes"]] for s in seeds if s in found.get(m, {})]
-        returns[m] = [np.array(x) for x in per_seed if x]
+        runs = [found[m][s] for s in seeds if s in found.get(m, {})]
+        returns[m] = [x for x in seed_returns(runs) if x.size]
+    paper = PAPER.get(env, {})
     references = [r for r in dict.fromkeys((paper_best(env, methods), "vanilla")) if r in methods and returns[r]]
     out = {}
     for ref in references:
@@ -329,7 +342,6 @@ def comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, 
                 continue
             rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{m}-{ref}".encode()]))
             diff, low, high = bootstrap_difference(returns[m], returns[ref], n_boot=n_boot, rng=rng)
-            paper = PAPER.get(env, {})
             theirs = paper[m][1] - paper[ref][1] if m in paper and ref in paper else None
             out[ref][m] = {
                 "diff": diff,
@@ -498,7 +510,7 @@ def by_param_table(env: str, s: dict):
         f"part, whatever the other parameters. Ranges: {ranges}. E_test is one fixed set of environments, so each "
         f"column holds the same episodes for every method. {episodes_note(s)}."
     )
-    header = ["method", *(f"{n} [{lo:.3g}, {hi:.3g}{']' if closed else ')'}" for _, n, lo, hi, closed in param_bins(env))]
+    header = ["method", *(bin_label(n, lo, hi, closed) for _, n, lo, hi, closed in param_bins(env))]
     rows = []
     for row in s["rows"]:
         rows.append([row_label(row), *(fmt(v) for v in row["by_param"])])
