@@ -235,6 +235,17 @@ def seed_returns(runs: list) -> list[np.ndarray]:
     return [np.array([float(e["return"]) for e in r["test_episodes"]]) for r in runs]
 
 
+def selection(run: dict) -> tuple[float, float, float]:
+    """(best step in thousands, the E_eval mean that chose best.pt, the last E_eval mean) of one run; NaN if absent."""
+    curve, best = run.get("eval_curve") or [], run.get("best_step")
+    at_best = [mean for step, mean, _ in curve if step == best]
+    return (
+        math.nan if best is None else best / 1000,
+        at_best[0] if at_best else math.nan,
+        curve[-1][1] if curve else math.nan,
+    )
+
+
 def method_stats(env: str, method: str, by_seed: dict, expected_seeds: list, n_boot: int, boot_seed: int, warnings: list):
     seeds = sorted(s for s in by_seed if s in expected_seeds)
     runs = [by_seed[s] for s in seeds]
@@ -268,6 +279,8 @@ def method_stats(env: str, method: str, by_seed: dict, expected_seeds: list, n_b
         warnings.append(f"{env}/{method}: {lacking} run(s) without test episodes, left out of the CI")
     out["episodes"] = int(sum(x.size for x in with_episodes))
     out["by_param"] = returns_by_param(env, runs)
+    picked = [selection(r) for r in runs]
+    out["selection"] = {k: _mean(v[i] for v in picked) for i, k in enumerate(("best_step_k", "eval_best", "eval_last"))}
     if with_episodes:
         rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{method}".encode()]))
         _, out["ci_low"], out["ci_high"] = bootstrap_iqm(with_episodes, n_boot=n_boot, rng=rng)
@@ -514,6 +527,24 @@ def by_param_table(env: str, s: dict):
     rows = []
     for row in s["rows"]:
         rows.append([row_label(row), *(fmt(v) for v in row["by_param"])])
+    return caption, header, rows, first_ablation(s)
+
+
+def selection_table(env: str, s: dict):
+    """How best.pt was chosen: its step, its E_eval score beside its test, and the last evaluation's score."""
+    caption = (
+        f"{ENV_TITLES.get(env, env)}: the choice of best.pt, means over seeds. The protocol keeps the weights with the "
+        "highest mean return on the E_eval episodes, evaluated every --eval-freq steps; that maximum over many "
+        "noisy evaluations overstates the weights' return, and the test on E_test measures it afresh (gap: E_eval "
+        "of best.pt minus its test). Last E_eval: the final weights' score on the same E_eval episodes, which the "
+        f"protocol does not test. {episodes_note(s)}."
+    )
+    header = ["method", "best step (k)", "E_eval of best.pt", "test of best.pt", "gap", "last E_eval"]
+    rows = []
+    for row in s["rows"]:
+        sel = row["selection"]
+        cells = [fmt(sel["best_step_k"], "{:.0f}"), fmt(sel["eval_best"]), fmt(row["mean"])]
+        rows.append([row_label(row), *cells, fmt(sel["eval_best"] - row["mean"], "{:+.1f}"), fmt(sel["eval_last"])])
     return caption, header, rows, first_ablation(s)
 
 
@@ -827,6 +858,7 @@ def generate(args, out: Path, envs_wanted, methods, seeds) -> int:
             f"iqm_ci_{env}": ci_table(env, s, args.bootstrap, args.bootstrap_seed),
             f"by_param_{env}": by_param_table(env, s),
             f"orderings_{env}": orderings_table(env, s, args.bootstrap, args.bootstrap_seed),
+            f"selection_{env}": selection_table(env, s),
         }
         for name, (caption, header, rows, first_ablation) in tables.items():
             md = markdown(caption, header, rows, first_ablation)

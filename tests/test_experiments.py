@@ -340,6 +340,19 @@ def test_report_orderings_table(synthetic, tmp_path):
     assert cells[1:5] == ["—"] * 4 and cells[5].startswith("+305 [") and cells[6:9] == ["+37", "holds", "no"]
 
 
+def test_report_selection_table(synthetic, tmp_path):
+    # best.pt chosen at the middle evaluation: its E_eval score is that evaluation's, the last one is the final's
+    run = {"eval_curve": [[10_000, 5.0, 1.0], [20_000, 90.0, 1.0], [30_000, 40.0, 1.0]], "best_step": 20_000}
+    assert report.selection(run) == (20.0, 90.0, 40.0)
+    best, at_best, last = report.selection({"eval_curve": [], "best_step": None})
+    assert math.isnan(best) and math.isnan(at_best) and math.isnan(last)
+    # synthetic Reparam: best.pt at 3k steps scoring shift + 30 (mean 40 over the shifts 0, 10, 20); test 153.75
+    summary = run_report(synthetic, tmp_path, "--no-figures")
+    row = next(r for r in summary["envs"]["walker"]["rows"] if r["method"] == "reparam")
+    assert row["selection"] == {"best_step_k": 3.0, "eval_best": 40.0, "eval_last": 40.0}
+    assert md_row(tmp_path / "selection_walker.md", "Reparam")[1:] == ["3", "40.0", "153.8", "-113.8", "40.0"]
+
+
 def test_report_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         report.main([str(tmp_path), "--out", str(tmp_path / "o"), "--methods", "reparam,nope"])
