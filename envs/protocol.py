@@ -135,40 +135,52 @@ def _make_env(env_id: str, kwargs: dict) -> gym.Env:
     return gym.make(env_id, **kwargs)
 
 
+def _cores() -> int:
+    """The CPU cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def _call(env: gym.Env, method: str, args: tuple, kwargs: dict) -> Any:
     """``env.method(*args, **kwargs)``; ``"spaces"`` gives ``(observation_space, action_space)``."""
     return (env.observation_space, env.action_space) if method == "spaces" else getattr(env, method)(*args, **kwargs)
 
 
-def _worker(conn, env_fn) -> None:
-    """One sub-env in its own process: runs ``(method, args, kwargs)`` calls on it until ``None`` arrives."""
-    env = env_fn()
+def _worker(conn, env_fns: list) -> None:
+    """Some sub-envs in their own process: runs ``{j: (method, args, kwargs)}`` calls on its j-th env until ``None``
+    arrives; answers ``(True, {j: result})``, or ``(False, (j, error))`` at the first call that fails."""
+    envs = [fn() for fn in env_fns]
     try:
-        while (call := conn.recv()) is not None:
-            try:
-                conn.send((True, _call(env, *call)))
-            except Exception as e:  # the caller raises it, naming the sub-env
-                conn.send((False, f"{type(e).__name__}: {e}"))
+        while (calls := conn.recv()) is not None:
+            results = {}
+            for j, c in calls.items():
+                try:
+                    results[j] = _call(envs[j], *c)
+                except Exception as e:  # the caller raises it, naming the sub-env
+                    conn.send((False, (j, f"{type(e).__name__}: {e}")))
+                    break
+            else:
+                conn.send((True, results))
     except (EOFError, KeyboardInterrupt):
         pass
     finally:
-        env.close()
+        for env in envs:
+            env.close()
 
 
 class _SubEnvs:
     """The sub-envs of one evaluation, each stepped on its own: an env whose episode is over idles instead of
-    playing a throwaway episode, as a gymnasium vector env would have to. In this process, or one worker
-    process per env (``asynchronous``), all called at once."""
+    playing a throwaway episode, as a gymnasium vector env would have to.
 
-    def __init__(self, fns: list, asynchronous: bool, context: str | None):
-        self.envs, self.pipes, self.procs, self.pending = None, [], [], set()
-        if not asynchronous:
-            self.envs = [fn() for fn in fns]
-            return
+    Sub-env i lives in process i % processes. Process 0 is this one: it steps its own share while the worker
+    processes step theirs, so that with one process per core no core waits for the others' round trip."""
+
+    def __init__(self, fns: list, processes: int, context: str | None):
+        self.processes, self.pipes, self.procs, self.pending = processes, [], [], set()
+        self.local = {i: fns[i]() for i in range(0, len(fns), processes)}
         ctx = multiprocessing.get_context(context)
-        for fn in fns:
+        for p in range(1, processes):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, fn), daemon=True)
+            proc = ctx.Process(target=_worker, args=(child, fns[p::processes]), daemon=True)
             proc.start()
             child.close()
             self.pipes.append(parent)
@@ -176,28 +188,33 @@ class _SubEnvs:
 
     def call(self, calls: dict[int, tuple[str, tuple, dict]]) -> dict[int, Any]:
         """``{i: (method, args, kwargs)}`` -> ``{i: result}`` (see :func:`_call`)."""
-        if self.envs is not None:
-            return {i: _call(self.envs[i], *c) for i, c in calls.items()}
-        for i, c in calls.items():
-            self.pipes[i].send(c)
-            self.pending.add(i)
+        P = self.processes
+        for p, pipe in enumerate(self.pipes, 1):
+            if mine := {i // P: c for i, c in calls.items() if i % P == p}:
+                pipe.send(mine)
+                self.pending.add(p)
         results = {}
-        for i in calls:
-            ok, value = self.pipes[i].recv()
-            self.pending.discard(i)
+        for i, c in calls.items():
+            if i % P == 0:
+                try:
+                    results[i] = _call(self.local[i], *c)
+                except Exception as e:
+                    raise RuntimeError(f"evaluation sub-env {i}: {type(e).__name__}: {e}") from e
+        for p in sorted(self.pending):
+            ok, value = self.pipes[p - 1].recv()
+            self.pending.discard(p)
             if not ok:
-                raise RuntimeError(f"evaluation sub-env {i}: {value}")
-            results[i] = value
+                j, error = value
+                raise RuntimeError(f"evaluation sub-env {j * P + p}: {error}")
+            results.update({j * P + p: result for j, result in value.items()})
         return results
 
     def close(self) -> None:
-        if self.envs is not None:
-            for env in self.envs:
-                env.close()
-            return
-        for i in self.pending:  # a call interrupted on our side: let its answer arrive before closing
-            if self.pipes[i].poll(10):
-                self.pipes[i].recv()
+        for env in self.local.values():
+            env.close()
+        for p in self.pending:  # a call interrupted on our side: let its answer arrive before closing
+            if self.pipes[p - 1].poll(10):
+                self.pipes[p - 1].recv()
         for pipe in self.pipes:
             try:
                 pipe.send(None)
@@ -219,6 +236,7 @@ def evaluate(
     *,
     num_envs: int = 4,
     asynchronous: bool = True,
+    processes: int | None = None,
     max_steps: int | None = None,
     progress: bool = False,
     desc: str = "eval",
@@ -232,9 +250,11 @@ def evaluate(
     takes); rows of sub-envs that have no episode left to run are ignored. Actions are clipped to the action
     space, as in training.
 
-    ``num_envs`` sub-envs (at most ``len(pairs)``) run in worker processes (``asynchronous=True``, one process
-    each, ``context`` = multiprocessing start method) or in this process; an env whose episode is over is not
-    stepped again until it gets the next pair, and idles once none is left. ``max_steps`` overrides
+    ``num_envs`` sub-envs (at most ``len(pairs)``) run side by side. ``asynchronous=True`` spreads them over
+    ``processes`` processes (default: one per CPU core this process may use, at most one per sub-env), this one
+    and worker processes (``context`` = multiprocessing start method); ``asynchronous=False`` keeps them all in
+    this process. The records do not depend on either. An env whose episode is over is not stepped again until
+    it gets the next pair, and idles once none is left. ``max_steps`` overrides
     the env id's time limit (smoke tests only: results are then not comparable). ``progress`` prints
     ``"{desc} 120/500 ..."`` lines to stderr at most every ``progress_interval_s`` seconds.
 
@@ -248,13 +268,16 @@ def evaluate(
     todo = [(space.validate(psi), int(seed)) for psi, seed in pairs]
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if processes is not None and processes < 1:
+        raise ValueError(f"processes must be >= 1 or None, got {processes}")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1 or None, got {max_steps}")
     if not todo:
         return []
     n = min(num_envs, len(todo))
     make_kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
-    subs = _SubEnvs([functools.partial(_make_env, env_id, make_kwargs) for _ in range(n)], asynchronous and n > 1, context)
+    processes = min(n, processes or _cores()) if asynchronous else 1
+    subs = _SubEnvs([functools.partial(_make_env, env_id, make_kwargs) for _ in range(n)], processes, context)
     records: list[dict | None] = [None] * len(todo)
     slot = [-1] * n  # index of the pair sub-env i runs, -1 once it idles
     ret = [0.0] * n

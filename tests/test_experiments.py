@@ -553,6 +553,21 @@ def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
         assert needle in err and err.count("\n") == 1, (argv, err)
 
 
+# -- bench_eval ---------------------------------------------------------------------------------------------------
+def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint):
+    cmd = [sys.executable, str(ROOT / "experiments" / "bench_eval.py"), "--env", "walker", "--repeats", "2"]
+    cmd += ["--checkpoint", str(tiny_checkpoint), "--episodes", "3", "--num-envs", "2", "--layouts", "1", "2"]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=300).stdout
+    lines = out.splitlines()
+    assert lines[0] == "walker: 3 E_eval episodes on 2 sub-envs, torch threads 1"
+    rounds = [line for line in lines if line.startswith("round ")]
+    assert [r.split(":")[0] for r in rounds] == [f"round {r}, processes {k}" for r in (1, 2) for k in (1, 2)]
+    assert len({r.split("inference), ")[1] for r in rounds}) == 1  # the same episodes (steps) in every layout
+    assert lines[-2].startswith("processes 1: ") and lines[-1].startswith("processes 2: ") and "inference" in lines[-1]
+    bad = subprocess.run([*cmd, "--layouts", "0"], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+    assert bad.returncode == 2 and "--layouts must be >= 1" in bad.stderr
+
+
 # -- psi_probe ----------------------------------------------------------------------------------------------------
 def test_psi_probe_shows_the_policy_a_clipped_psi_and_leaves_the_env_alone(tiny_checkpoint, tmp_path, capsys):
     import torch

@@ -230,9 +230,16 @@ def reference(walker_pairs):
     return _single_env_records(walker_pairs)
 
 
-@pytest.mark.parametrize("num_envs, asynchronous", [(1, False), (2, False), (2, True)])
-def test_evaluate_matches_single_env(walker_pairs, reference, num_envs, asynchronous):
-    records = envs.evaluate(_policy, "walker", walker_pairs, num_envs=num_envs, asynchronous=asynchronous, max_steps=MAX_STEPS)
+# (num_envs, asynchronous, processes): in this process; one sub-env here and one in a worker; two here and two in a
+# worker; one here and two workers of one sub-env each
+LAYOUTS = [(1, False, None), (2, False, None), (2, True, 2), (4, True, 2), (3, True, 3)]
+
+
+@pytest.mark.parametrize("num_envs, asynchronous, processes", LAYOUTS)
+def test_evaluate_matches_single_env(walker_pairs, reference, num_envs, asynchronous, processes):
+    records = envs.evaluate(
+        _policy, "walker", walker_pairs, num_envs=num_envs, asynchronous=asynchronous, processes=processes, max_steps=MAX_STEPS
+    )
     assert len(records) == len(walker_pairs)
     lengths = {r["length"] for r in records}
     assert MAX_STEPS in lengths and min(lengths) < MAX_STEPS  # the test covers both truncation and termination
@@ -277,23 +284,42 @@ def test_evaluate_steps_only_live_episodes(walker_pairs, reference, monkeypatch)
     assert len(_CountSteps.calls) == sum(r["length"] for r in records)
 
 
-def test_evaluate_names_a_failing_worker_and_closes_the_others(walker_pairs, monkeypatch):
+@pytest.mark.parametrize("where, sub_env", [("worker", 1), ("here", 0)])
+def test_evaluate_names_a_failing_sub_env_and_closes_the_others(walker_pairs, monkeypatch, where, sub_env):
+    """Sub-env 0 runs in this process, sub-env 1 in a worker: whichever fails is named, and no worker is left."""
+
     def broken(env_id, kwargs):
         env = _CountSteps(envs.protocol.gym.make(env_id, **kwargs))
-        env.fail_at_30 = True
+        env.fail_at_30 = (multiprocessing.parent_process() is not None) == (where == "worker")
         return env
 
     monkeypatch.setattr(envs.protocol, "_make_env", broken)  # forked workers inherit it
     _CountSteps.calls = []
-    with pytest.raises(RuntimeError, match=r"evaluation sub-env \d: ValueError: a broken env"):
-        envs.evaluate(_policy, "walker", walker_pairs, num_envs=2, asynchronous=True, max_steps=MAX_STEPS, context="fork")
+    with pytest.raises(RuntimeError, match=rf"evaluation sub-env {sub_env}: ValueError: a broken env"):
+        envs.evaluate(_policy, "walker", walker_pairs, num_envs=2, processes=2, max_steps=MAX_STEPS, context="fork")
     assert not multiprocessing.active_children()
+
+
+def test_evaluate_carracing_records_do_not_depend_on_the_processes():
+    """The CarRacing sub-envs render their images in whichever process holds them: same records in every layout."""
+    pairs = envs.eval_set("carracing")[:3]
+
+    def steer(obs):  # deterministic, depends on the image (so a wrong frame would change the actions)
+        green = obs["image"][:, 60:84, :, 1].astype(np.float64).mean(axis=(1, 2)) / 255.0
+        return np.stack([np.sin(8.0 * green), np.full_like(green, 0.3), np.zeros_like(green)], 1)
+
+    layouts = [dict(asynchronous=False), dict(processes=2), dict(processes=3)]
+    runs = [envs.evaluate(steer, "carracing", pairs, num_envs=3, max_steps=60, **kw) for kw in layouts]
+    assert runs[0] == runs[1] == runs[2]
+    assert len({r["return"] for r in runs[0]}) == 3  # three different episodes
 
 
 def test_evaluate_errors(walker_pairs):
     assert envs.evaluate(_policy, "walker", []) == []
     with pytest.raises(ValueError, match="num_envs"):
         envs.evaluate(_policy, "walker", walker_pairs, num_envs=0)
+    with pytest.raises(ValueError, match="processes must be >= 1"):
+        envs.evaluate(_policy, "walker", walker_pairs, processes=0)
     with pytest.raises(ValueError, match="shape"):
         envs.evaluate(lambda obs: np.zeros(4), "walker", walker_pairs[:1], num_envs=1, max_steps=5)
     with pytest.raises(ValueError, match="outside its valid range"):
