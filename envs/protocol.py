@@ -172,7 +172,7 @@ class _SubEnvs:
     playing a throwaway episode, as a gymnasium vector env would have to.
 
     Sub-env i lives in process i % processes. Process 0 is this one: it steps its own share while the worker
-    processes step theirs, so that with one process per core no core waits for the others' round trip."""
+    processes step theirs: with one process per core, every core steps envs."""
 
     def __init__(self, fns: list, processes: int, context: str | None):
         self.processes, self.pipes, self.procs, self.pending = processes, [], [], set()
