@@ -884,19 +884,27 @@ BLOCK = re.compile(r"(<!-- report:([\w-]+) -->\n)(.*?)(<!-- /report:\2 -->)", re
 
 
 def fill_readme(text: str, out: Path) -> tuple[str, list[str]]:
-    """``text`` with every report block replaced by the table of its name in ``out``; and the problems found."""
-    problems = []
+    """``text`` with every report block replaced by the table of its name in ``out``; and the problems found.
+    A block of an env this report has no table of (e.g. ``paper_carracing`` in a walker report) is another
+    report's and is left as it is, so one README can hold the blocks of a report per env."""
+    problems, filled_blocks = [], []
+    covered = {env for env in ENV_TITLES if any(out.glob(f"*_{env}.md"))}
 
     def table(match):
-        path = out / f"{match.group(2)}.md"
-        if not path.is_file():
-            problems.append(f"block report:{match.group(2)} names no table of this report")
+        name = match.group(2)
+        if name.rsplit("_", 1)[-1] in set(ENV_TITLES) - covered:
             return match.group(0)
+        path = out / f"{name}.md"
+        if not path.is_file():
+            problems.append(f"block report:{name} names no table of this report")
+            return match.group(0)
+        filled_blocks.append(name)
         return match.group(1) + path.read_text().rstrip("\n") + "\n" + match.group(4)
 
     filled = BLOCK.sub(table, text)
-    if not BLOCK.search(text):
-        problems.append("no <!-- report:NAME --> ... <!-- /report:NAME --> block")
+    if not filled_blocks and not problems:
+        envs = ", ".join(sorted(covered))
+        problems.append(f"no <!-- report:NAME --> ... <!-- /report:NAME --> block of this report's envs ({envs})")
     return filled, problems
 
 

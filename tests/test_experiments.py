@@ -188,10 +188,19 @@ def test_report_readme_block_and_check(synthetic, tmp_path, capsys):
     assert f"{readme}: a report block differs" in err
     assert (out / "table_walker.md").read_text() == "edited by hand\n" and not (out / "per_seed_walker.tex").exists()
 
-    # a README without a block, or with a block naming no table, is an error, not a silent no-op
-    readme.write_text("no block\n")
-    assert report.main([str(synthetic), "--out", str(out), *args]) == 1
-    assert "no <!-- report:NAME -->" in capsys.readouterr().err
+    # a README without a block (of this report's envs), or with a block naming no table, is an error, not a no-op
+    for text in ("no block\n", "<!-- report:paper_carracing -->\nkept\n<!-- /report:paper_carracing -->\n"):
+        readme.write_text(text)
+        assert report.main([str(synthetic), "--out", str(out), *args]) == 1
+        assert "/report:NAME --> block of this report's envs (walker)" in capsys.readouterr().err
+        assert readme.read_text() == text
+    # the block of an env without a table here is another report's: left as it is, beside the filled ones
+    other = "<!-- report:paper_carracing -->\nthe CarRacing report's table\n<!-- /report:paper_carracing -->\n"
+    readme.write_text(other + "\n<!-- report:paper_walker -->\n<!-- /report:paper_walker -->\n")
+    assert report.main([str(synthetic), "--out", str(out), *args]) == 0
+    assert readme.read_text() == other + f"\n<!-- report:paper_walker -->\n{table.rstrip()}\n<!-- /report:paper_walker -->\n"
+    (out / "old_walker.md").unlink()
+    assert report.main([str(synthetic), "--out", str(out), *args, "--check"]) == 0, capsys.readouterr().err
     readme.write_text("<!-- report:table_nope -->\n<!-- /report:table_nope -->\n")
     assert report.main([str(synthetic), "--out", str(out), *args]) == 1
     assert "block report:table_nope names no table" in capsys.readouterr().err
