@@ -28,6 +28,10 @@ With ``--results DIR`` (the committed results, e.g. ``results/walker``) a run wh
 exists is skipped as well, and every run that finishes has its ``results.json`` copied there: on a fresh clone
 the sweep redoes nothing that is committed, and what it finishes is ready to commit.
 
+With more than one worker the runs share the cores, and get ``OMP_WAIT_POLICY=PASSIVE`` unless it is set:
+OpenMP's idle threads then sleep instead of spinning, which made a CarRacing update beside another busy
+process about 2x faster (``docs/performance.md``); a run alone on its cores is faster with the spinning default.
+
 A failing run (non-zero exit, a missing script, or no ``results.json`` at the end) is reported with the tail
 of its log and does not stop the others. At the end a summary table (run, status, wall time) is printed;
 the exit status is 1 if any run failed, 2 for bad arguments, 130 when interrupted (Ctrl-C; killed runs
@@ -209,7 +213,7 @@ def log_tail(path: Path, n: int = TAIL_LINES) -> list[str]:
 class Sweep:
     """Launches runs from a thread pool; every thread waits on its own subprocess."""
 
-    def __init__(self, results_dir: Path | None = None):
+    def __init__(self, results_dir: Path | None = None, workers: int = 1):
         self.results_dir = results_dir
         self.lock = threading.Lock()
         self.procs: set[subprocess.Popen] = set()
@@ -219,6 +223,8 @@ class Sweep:
         self.env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
             self.env.setdefault(var, "1")
+        if workers > 1:  # runs beside each other: an idle OpenMP thread that spins takes a core from another run
+            self.env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
     def execute(self, run: Run) -> Run:
         if self.stopping.is_set():
@@ -581,7 +587,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(shlex.join(r.cmd) + missing)
         return 0
 
-    sweep = Sweep(results_dir)
+    sweep = Sweep(results_dir, args.workers)
     pool = ThreadPoolExecutor(max_workers=args.workers)
     finished = 0
     try:

@@ -429,6 +429,14 @@ def test_sweep_with_committed_results_redoes_nothing_on_a_fresh_machine(tmp_path
     assert "total: 1 skipped" in capsys.readouterr().out and not (tmp_path / "fresh").exists()
 
 
+def test_sweep_runs_beside_each_other_let_idle_openmp_threads_sleep(monkeypatch):
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    assert "OMP_WAIT_POLICY" not in sweep.Sweep(workers=1).env  # alone on the cores: spinning is faster
+    assert sweep.Sweep(workers=2).env["OMP_WAIT_POLICY"] == "PASSIVE"
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    assert sweep.Sweep(workers=2).env["OMP_WAIT_POLICY"] == "ACTIVE"  # the user's choice stands
+
+
 def test_sweep_failure_does_not_stop_the_rest(tmp_path, capsys, monkeypatch, sweep_env):
     failing = tmp_path / "fail.py"
     failing.write_text("import sys\nprint('boom: bad things')\nsys.exit(1)\n")
