@@ -52,6 +52,7 @@ def main() -> None:
 
     import envs
     import envs.replay
+    import envs.training
 
     spec = importlib.util.spec_from_file_location("script", Path(cli.root) / SCRIPTS[cli.env])
     script = importlib.util.module_from_spec(spec)
@@ -63,7 +64,10 @@ def main() -> None:
     agent = script.make_agent(args, env.observation_space, env.action_space).eval()
     env.close()
     if cli.checkpoint:
-        agent.load_state_dict(envs.replay.load_checkpoint(cli.checkpoint)["agent"])
+        try:
+            agent.load_state_dict(envs.replay.load_checkpoint(cli.checkpoint)["agent"])
+        except (envs.training.UsageError, KeyError, RuntimeError) as e:  # unreadable, foreign, another agent's
+            parser.error(f"--checkpoint {cli.checkpoint}: {type(e).__name__}: {e}")
     policy = envs.protocol.agent_policy(agent, cli.env)
     inference = [0.0]
 
@@ -73,7 +77,10 @@ def main() -> None:
         inference[0] += time.perf_counter() - t
         return actions
 
-    pairs = envs.eval_set(cli.env)[: cli.episodes]
+    pairs = envs.eval_set(cli.env)
+    if cli.episodes > len(pairs):
+        parser.error(f"--episodes must be <= {len(pairs)}, the size of E_eval")
+    pairs = pairs[: cli.episodes]
     knows_layouts = "processes" in inspect.signature(envs.evaluate).parameters
     layouts = {str(k): {"processes": k} for k in cli.layouts} if knows_layouts else {"default": {}}
     times = {name: [] for name in layouts}

@@ -581,8 +581,13 @@ def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint):
     assert [r.split(":")[0] for r in rounds] == [f"round {r}, processes {k}" for r in (1, 2) for k in (1, 2)]
     assert len({r.split("inference), ")[1] for r in rounds}) == 1  # the same episodes (steps) in every layout
     assert lines[-2].startswith("processes 1: ") and lines[-1].startswith("processes 2: ") and "inference" in lines[-1]
-    bad = subprocess.run([*cmd, "--layouts", "0"], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
-    assert bad.returncode == 2 and "--layouts must be >= 1" in bad.stderr
+    for flags, needle in (
+        (["--layouts", "0"], "--layouts must be >= 1"),
+        (["--episodes", "11"], "--episodes must be <= 10, the size of E_eval"),
+        (["--checkpoint", str(ROOT / "README.md")], "--checkpoint"),
+    ):
+        bad = subprocess.run([*cmd, *flags], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
+        assert bad.returncode == 2 and needle in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
 
 
 # -- psi_probe ----------------------------------------------------------------------------------------------------
