@@ -175,16 +175,22 @@ class _SubEnvs:
     processes step theirs: with one process per core, every core steps envs."""
 
     def __init__(self, fns: list, processes: int, context: str | None):
-        self.processes, self.pipes, self.procs, self.pending = processes, [], [], set()
-        self.local = {i: fns[i]() for i in range(0, len(fns), processes)}
+        self.processes, self.n_envs = processes, len(fns)
+        self.pipes, self.procs, self.pending, self.local = [], [], set(), {}
         ctx = multiprocessing.get_context(context)
-        for p in range(1, processes):
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, fns[p::processes]), daemon=True)
-            proc.start()
-            child.close()
-            self.pipes.append(parent)
-            self.procs.append(proc)
+        try:
+            for p in range(1, processes):  # the workers first, so that a forked one holds none of this one's envs
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_worker, args=(child, fns[p::processes]), daemon=True)
+                proc.start()
+                child.close()
+                self.pipes.append(parent)
+                self.procs.append(proc)
+            for i in range(0, len(fns), processes):
+                self.local[i] = fns[i]()
+        except BaseException:
+            self.close()
+            raise
 
     def call(self, calls: dict[int, tuple[str, tuple, dict]]) -> dict[int, Any]:
         """``{i: (method, args, kwargs)}`` -> ``{i: result}`` (see :func:`_call`)."""
@@ -201,8 +207,13 @@ class _SubEnvs:
                 except Exception as e:
                     raise RuntimeError(f"evaluation sub-env {i}: {type(e).__name__}: {e}") from e
         for p in sorted(self.pending):
-            ok, value = self.pipes[p - 1].recv()
-            self.pending.discard(p)
+            try:
+                ok, value = self.pipes[p - 1].recv()
+            except (EOFError, OSError):
+                subs = ", ".join(map(str, range(p, self.n_envs, P)))
+                raise RuntimeError(f"evaluation worker process of sub-envs {subs} died (its error is above)") from None
+            finally:
+                self.pending.discard(p)
             if not ok:
                 j, error = value
                 raise RuntimeError(f"evaluation sub-env {j * P + p}: {error}")
@@ -210,23 +221,30 @@ class _SubEnvs:
         return results
 
     def close(self) -> None:
-        for env in self.local.values():
-            env.close()
-        for p in self.pending:  # a call interrupted on our side: let its answer arrive before closing
-            if self.pipes[p - 1].poll(10):
-                self.pipes[p - 1].recv()
-        for pipe in self.pipes:
-            try:
-                pipe.send(None)
-            except OSError:
-                pass
-        for proc in self.procs:
-            proc.join(10)
-            if proc.is_alive():
-                proc.kill()  # SIGTERM would be ignored (leave_signals_to_parent)
-                proc.join()
-        for pipe in self.pipes:
-            pipe.close()
+        """Stops the workers (each in turn: whatever failed before), then closes this process's envs."""
+        try:
+            for p in self.pending:  # a call interrupted on our side: let its answer arrive before closing
+                try:
+                    if self.pipes[p - 1].poll(10):
+                        self.pipes[p - 1].recv()
+                except (EOFError, OSError):  # that worker is gone
+                    pass
+            self.pending.clear()
+            for pipe in self.pipes:
+                try:
+                    pipe.send(None)
+                except OSError:
+                    pass
+            for proc in self.procs:
+                proc.join(10)
+                if proc.is_alive():
+                    proc.kill()  # SIGTERM would be ignored (leave_signals_to_parent)
+                    proc.join()
+            for pipe in self.pipes:
+                pipe.close()
+        finally:
+            for env in self.local.values():
+                env.close()
 
 
 def evaluate(

@@ -81,6 +81,8 @@ def main() -> None:
     if cli.episodes > len(pairs):
         parser.error(f"--episodes must be <= {len(pairs)}, the size of E_eval")
     pairs = pairs[: cli.episodes]
+    if max(cli.layouts) > min(cli.num_envs, len(pairs)):  # evaluate would run fewer processes than the label says
+        parser.error(f"--layouts: at most one process per sub-env, here {min(cli.num_envs, len(pairs))}")
     knows_layouts = "processes" in inspect.signature(envs.evaluate).parameters
     layouts = {str(k): {"processes": k} for k in cli.layouts} if knows_layouts else {"default": {}}
     times = {name: [] for name in layouts}

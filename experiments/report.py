@@ -885,10 +885,11 @@ BLOCK = re.compile(r"(<!-- report:([\w-]+) -->\n)(.*?)(<!-- /report:\2 -->)", re
 
 def fill_readme(text: str, out: Path) -> tuple[str, list[str]]:
     """``text`` with every report block replaced by the table of its name in ``out``; and the problems found.
-    A block of an env this report has no table of (e.g. ``paper_carracing`` in a walker report) is another
-    report's and is left as it is, so one README can hold the blocks of a report per env."""
+    A block of an env this report does not cover (e.g. ``paper_carracing`` in a walker report) is another
+    report's and is left as it is, so one README can hold the blocks of a report per env. The envs covered are
+    those of the report just made (its ``summary.json``), whatever older tables ``out`` may hold."""
     problems, filled_blocks = [], []
-    covered = {env for env in ENV_TITLES if any(out.glob(f"*_{env}.md"))}
+    covered = set(json.loads((out / "summary.json").read_text())["envs"])
 
     def table(match):
         name = match.group(2)

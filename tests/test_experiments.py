@@ -194,12 +194,15 @@ def test_report_readme_block_and_check(synthetic, tmp_path, capsys):
         assert report.main([str(synthetic), "--out", str(out), *args]) == 1
         assert "/report:NAME --> block of this report's envs (walker)" in capsys.readouterr().err
         assert readme.read_text() == text
-    # the block of an env without a table here is another report's: left as it is, beside the filled ones
+    # the block of an env this report does not cover is another report's: left as it is, beside the filled ones,
+    # even where an older report left that env's tables in --out
     other = "<!-- report:paper_carracing -->\nthe CarRacing report's table\n<!-- /report:paper_carracing -->\n"
+    (out / "paper_carracing.md").write_text("a stale table\n")
     readme.write_text(other + "\n<!-- report:paper_walker -->\n<!-- /report:paper_walker -->\n")
     assert report.main([str(synthetic), "--out", str(out), *args]) == 0
     assert readme.read_text() == other + f"\n<!-- report:paper_walker -->\n{table.rstrip()}\n<!-- /report:paper_walker -->\n"
     (out / "old_walker.md").unlink()
+    (out / "paper_carracing.md").unlink()
     assert report.main([str(synthetic), "--out", str(out), *args, "--check"]) == 0, capsys.readouterr().err
     readme.write_text("<!-- report:table_nope -->\n<!-- /report:table_nope -->\n")
     assert report.main([str(synthetic), "--out", str(out), *args]) == 1
@@ -584,6 +587,7 @@ def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint):
     for flags, needle in (
         (["--layouts", "0"], "--layouts must be >= 1"),
         (["--episodes", "11"], "--episodes must be <= 10, the size of E_eval"),
+        (["--layouts", "1", "3"], "--layouts: at most one process per sub-env, here 2"),
         (["--checkpoint", str(ROOT / "README.md")], "--checkpoint"),
     ):
         bad = subprocess.run([*cmd, *flags], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)

@@ -268,8 +268,6 @@ class _CountSteps(gym.Wrapper):
 
     def step(self, action):
         _CountSteps.calls.append(1)
-        if len(_CountSteps.calls) == 30 and getattr(self, "fail_at_30", False):
-            raise ValueError("a broken env")
         return self.env.step(action)
 
 
@@ -284,20 +282,58 @@ def test_evaluate_steps_only_live_episodes(walker_pairs, reference, monkeypatch)
     assert len(_CountSteps.calls) == sum(r["length"] for r in records)
 
 
-@pytest.mark.parametrize("where, sub_env", [("worker", 1), ("here", 0)])
-def test_evaluate_names_a_failing_sub_env_and_closes_the_others(walker_pairs, monkeypatch, where, sub_env):
-    """Sub-env 0 runs in this process, sub-env 1 in a worker: whichever fails is named, and no worker is left."""
+class _FailAtStep(gym.Wrapper):
+    def __init__(self, env, at: int, how: str):
+        super().__init__(env)
+        self.at, self.how, self.steps = at, how, 0
 
-    def broken(env_id, kwargs):
-        env = _CountSteps(envs.protocol.gym.make(env_id, **kwargs))
-        env.fail_at_30 = (multiprocessing.parent_process() is not None) == (where == "worker")
-        return env
+    def step(self, action):
+        self.steps += 1
+        if self.steps == self.at:
+            if self.how == "die":
+                os._exit(3)  # a crash: the worker process is gone without an answer
+            raise ValueError("a broken env")
+        return self.env.step(action)
 
-    monkeypatch.setattr(envs.protocol, "_make_env", broken)  # forked workers inherit it
-    _CountSteps.calls = []
-    with pytest.raises(RuntimeError, match=rf"evaluation sub-env {sub_env}: ValueError: a broken env"):
-        envs.evaluate(_policy, "walker", walker_pairs, num_envs=2, processes=2, max_steps=MAX_STEPS, context="fork")
+
+@pytest.mark.parametrize("where, how, message", [
+    ("worker", "raise", "evaluation sub-env 3: ValueError: a broken env"),
+    ("here", "raise", "evaluation sub-env 2: ValueError: a broken env"),
+    ("worker", "die", "evaluation worker process of sub-envs 1, 3 died"),
+])  # fmt: skip
+def test_evaluate_names_a_failing_sub_env_and_closes_the_others(walker_pairs, monkeypatch, where, how, message):
+    """Sub-envs 0 and 2 run in this process, 1 and 3 in one worker: the second env built in either process fails
+    at its 5th step. The error names it (or its worker), and no worker is left behind."""
+    built = []  # per process: the worker is forked before this process builds its envs
+
+    def make(env_id, kwargs):
+        built.append(env_id)
+        env = gym.make(env_id, **kwargs)
+        in_worker = multiprocessing.parent_process() is not None
+        return _FailAtStep(env, 5, how) if len(built) == 2 and in_worker == (where == "worker") else env
+
+    monkeypatch.setattr(envs.protocol, "_make_env", make)
+    with pytest.raises(RuntimeError, match=message):
+        envs.evaluate(_policy, "walker", walker_pairs, num_envs=4, processes=2, max_steps=MAX_STEPS, context="fork")
     assert not multiprocessing.active_children()
+
+
+def test_evaluate_default_layout_is_one_process_per_core(walker_pairs, reference, monkeypatch):
+    """The scripts' call (asynchronous, no processes given): as many processes as cores, at most one per sub-env."""
+    layouts = []
+    real = envs.protocol._SubEnvs
+    monkeypatch.setattr(
+        envs.protocol, "_SubEnvs", lambda fns, processes, context: layouts.append(processes) or real(fns, processes, context)
+    )
+    for cores in (8, 2, 1):
+        monkeypatch.setattr(envs.protocol, "_cores", lambda cores=cores: cores)
+        records = envs.evaluate(_policy, "walker", walker_pairs, num_envs=3, max_steps=MAX_STEPS)
+        assert [r["return"] for r in records] == [ref[0] for ref in reference]
+    assert layouts == [3, 2, 1]
+    monkeypatch.undo()
+    monkeypatch.delattr(os, "sched_getaffinity", raising=False)  # e.g. macOS
+    monkeypatch.setattr(os, "cpu_count", lambda: None)
+    assert envs.protocol._cores() == 1
 
 
 def test_evaluate_carracing_records_do_not_depend_on_the_processes():
