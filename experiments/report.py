@@ -548,6 +548,13 @@ def selection_table(env: str, s: dict):
     return caption, header, rows, first_ablation(s)
 
 
+METRICS_NOTE = {  # how our metric columns relate to the paper's (docs/envs.md defines ours)
+    "walker": "The walker's last column is our walking steps beside the paper's 'steps covered'; our metrics are defined "
+    "in docs/envs.md.",
+    "carracing": "Our metrics are defined in docs/envs.md.",
+}
+
+
 def paper_table(env: str, s: dict):
     """Ours beside the paper's tables 1-2: each cell "ours / paper", the paper's ± convention for the reward."""
     unit = PAPER_TIME_UNIT[env]
@@ -557,8 +564,7 @@ def paper_table(env: str, s: dict):
         f"deviation over the test episodes, the paper's convention (our std over seeds is in the main table). IQM: mean "
         f"over seeds of each seed's IQM, with our 95% bootstrap CI; the paper's from its per-seed table. Training time "
         f"in {unit}, on different hardware: ours is the wall clock of training, without the final test, on the machine "
-        f"named in docs/performance.md. The walker's last column is our walking steps beside the paper's 'steps "
-        f"covered'; our metrics are defined in docs/envs.md. {episodes_note(s)}."
+        f"named in docs/performance.md. {METRICS_NOTE[env]} {episodes_note(s)}."
     )
     header = ["method", "reward", "IQM [95% CI]", *(title for _, title, _ in METRICS[env]), f"training time ({unit})"]
     rows = []

@@ -303,6 +303,7 @@ def test_report_carracing(tmp_path):
     assert rows["vanilla"]["by_param"][5] == 200.0
     assert md_row(out / "paper_carracing.md", "Reparam-M")[1] == f"550 ± {np.std([700, 600, 500, 400]):.0f} / 650 ± 134"
     assert md_row(out / "paper_carracing.md", "Vanilla")[-1].startswith("2.00 / 3.8")  # hours, as the paper gives them
+    assert "walker" not in (out / "paper_carracing.md").read_text().lower()  # its caption speaks of CarRacing's columns
     assert md_row(out / "by_param_carracing.md", "Reparam-M")[1:4] == ["700.0", "600.0", "450.0"]
     grid = report.load_runs(tmp_path / "runs", [])
     assert report.curriculum_keys("carracing", summary["envs"]["carracing"], grid) == {"reparam-m": ["upper_"]}
