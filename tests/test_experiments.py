@@ -553,6 +553,17 @@ def test_the_committed_walker_agent_plays_as_the_readme_says(capsys):
     assert ret > 200 and 1000 < steps <= 1600 and "(failure none" in line, line
 
 
+def test_the_committed_carracing_agent_drives(capsys):
+    """results/pretrained/carracing_reparam-m_seed3.pt still loads into today's agent and drives along the easiest
+    track (300 steps: the README's 1000-step episodes take too long for a test)."""
+    play = load_script(ROOT / "experiments" / "play.py")
+    agent = str(ROOT / "results/pretrained/carracing_reparam-m_seed3.pt")
+    assert play.main([agent, "--params", "0.31", "0.05", "--max-episode-steps", "300"]) == 0
+    line = capsys.readouterr().out.splitlines()[1]  # "seed 0: return 17.0 in 300 steps (tiles_visited 15, ..." here
+    ret, tiles = float(line.split()[3]), int(line.split("tiles_visited ")[1].split(",")[0])
+    assert ret > 0 and tiles >= 10, line  # standing still: -30 and no tile; loose bounds for another CPU's floats
+
+
 def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
     import torch
 
