@@ -538,7 +538,8 @@ def main(args):
         queued = np.array(ckpt["queued"])
     episode_x0 = [next_obs[obs_key][i].copy() for i in range(args.num_envs)] if ckpt is None else ckpt["episode_x0"]
     next_done = torch.zeros(args.num_envs).to(device)
-    timer = envs.PhaseTimer(["env", "inference", "update", "curriculum", "eval"])
+    # the phase totals live in progress, so last.pt keeps them and a resumed run goes on adding to them
+    timer = envs.PhaseTimer(["env", "inference", "update", "curriculum", "eval"], progress.setdefault("timers_s", {}))
     start_time, start_step, last_print, train_time_before = time.time(), global_step, 0.0, progress["train_time"]
     stop_requested = envs.stop_on_signals()  # Ctrl-C or SIGTERM: finish the update, write last.pt, stop
     run_log = {"progress": progress, "run_dir": run_dir, "writer": writer, "args": args}  # for evaluation and the test
@@ -671,7 +672,7 @@ def main(args):
         for k, v in {**losses, "explained_variance": explained_var}.items():
             writer.add_scalar(f"losses/{k}", v, global_step)
         elapsed = time.time() - start_time
-        sps = int((global_step - start_step) / max(elapsed - timer.totals["eval"], 1e-9))
+        sps = int((global_step - start_step) / max(elapsed - timer.this_process("eval"), 1e-9))
         writer.add_scalar("charts/SPS", sps, global_step)
         timer.log(writer, global_step)
 

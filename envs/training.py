@@ -97,10 +97,14 @@ def default_signals() -> None:
 
 class PhaseTimer:
     """Wall time per phase of the loop: ``lap(name)`` adds the time since the previous lap to ``totals[name]``;
-    ``lap()`` only restarts the clock."""
+    ``lap()`` only restarts the clock. ``totals``: a dict to add to (a resumed run's, from its checkpoint), which
+    the timer updates in place; a phase it lacks starts at 0."""
 
-    def __init__(self, names: Iterable[str]):
-        self.totals = dict.fromkeys(names, 0.0)
+    def __init__(self, names: Iterable[str], totals: dict | None = None):
+        self.totals = {} if totals is None else totals
+        for name in names:
+            self.totals.setdefault(name, 0.0)
+        self._at_start = dict(self.totals)
         self._last = time.time()
 
     def lap(self, name: str | None = None) -> None:
@@ -108,6 +112,10 @@ class PhaseTimer:
         if name is not None:
             self.totals[name] += now - self._last
         self._last = now
+
+    def this_process(self, name: str) -> float:
+        """The time of phase ``name`` since this timer was made: this process's part of a resumed run."""
+        return self.totals[name] - self._at_start[name]
 
     def log(self, writer, step: int) -> None:
         for k, v in self.totals.items():

@@ -169,6 +169,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     args = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1"]
     run(args, tmp_path, "whole")
     last = kill_after_first_checkpoint(SCRIPT, args, tmp_path, "killed")
+    saved_timers = torch.load(last, weights_only=False)["progress"]["timers_s"]
     out = run(["--resume", str(last)], tmp_path, "ignored-on-resume")  # no --total-timesteps: the run's own 4000
     assert "resumed" in out.stdout
     whole = envs.read_results(tmp_path / "whole" / "results.json")
@@ -177,6 +178,30 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     assert resumed["eval_curve"] == whole["eval_curve"]
     assert resumed["test_episodes"] == whole["test_episodes"]
     assert resumed["curriculum_curve"][-1][0] == 4000
+    # the phase times go on from the checkpoint's: results.json times the whole run, not only its last process
+    assert saved_timers["update"] > 0 and all(resumed["extra"]["timers_s"][k] > v for k, v in saved_timers.items())
+
+
+def test_a_run_stopped_in_its_final_test_resumes_to_the_test_alone(tmp_path):
+    """last.pt of the last update, results.json not yet written (a kill during the 500-episode test): the resumed
+    run trains no further and writes the results.json the whole run would have, phase times included."""
+    run(SMOKE, tmp_path, "run")
+    whole = envs.read_results(tmp_path / "run" / "results.json")
+    (tmp_path / "run" / "results.json").unlink()
+    out = run(["--resume", str(tmp_path / "run" / "last.pt")], tmp_path, "ignored-on-resume")
+    assert "resumed" in out.stdout and "step " not in out.stdout.replace("at step", "")  # no progress line: no update
+    resumed = envs.read_results(tmp_path / "run" / "results.json")
+    for key in ("eval_curve", "curriculum_curve", "best_step", "test_episodes", "train_time_s"):
+        assert resumed[key] == whole[key], key
+    assert resumed["extra"]["timers_s"] == whole["extra"]["timers_s"] and whole["extra"]["timers_s"]["update"] > 0
+
+
+def test_phase_timer_adds_to_a_resumed_runs_totals():
+    timer = envs.PhaseTimer(["env", "eval"], {"eval": 5.0})
+    timer.lap()
+    timer.lap("eval")
+    assert timer.totals["env"] == 0.0 and 5.0 <= timer.totals["eval"] < 5.5
+    assert 0.0 <= timer.this_process("eval") < 0.5  # what the SPS of this process discounts
 
 
 @pytest.mark.parametrize(
