@@ -114,7 +114,16 @@ def resume_args(args, args_class):
     ckpt = None
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume)
-        runs_dir, run_name = os.path.split(os.path.dirname(os.path.abspath(args.resume)))  # wherever the run now lies
+        run_dir = os.path.dirname(os.path.abspath(args.resume))
+        best = ckpt.get("progress", {}).get("best")
+        if best is not None and not os.path.exists(os.path.join(run_dir, "best.pt")):
+            # say so now, not after the remaining steps, when the final test would look for it
+            from envs.training import UsageError
+
+            raise UsageError(
+                f"{args.resume}: the run's best.pt (step {best[0]}, which its final test uses) is not beside it in {run_dir}"
+            )
+        runs_dir, run_name = os.path.split(run_dir)  # wherever the run now lies
         overrides = {"resume": args.resume, "runs_dir": runs_dir, "run_name": run_name}
         if args.total_timesteps is not None:
             overrides["total_timesteps"] = args.total_timesteps

@@ -196,6 +196,17 @@ def test_a_run_stopped_in_its_final_test_resumes_to_the_test_alone(tmp_path):
     assert resumed["extra"]["timers_s"] == whole["extra"]["timers_s"] and whole["extra"]["timers_s"]["update"] > 0
 
 
+def test_resume_without_best_pt_is_a_clear_error_before_training(tmp_path):
+    """A last.pt carried to another machine without its best.pt: the final test would need it, so say so at once."""
+    run(SMOKE, tmp_path, "run")
+    (tmp_path / "run" / "best.pt").unlink()
+    (tmp_path / "run" / "results.json").unlink()
+    out = run(["--resume", str(tmp_path / "run" / "last.pt")], tmp_path, "ignored-on-resume", check=False)
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
+    assert "the run's best.pt (step " in out.stderr and f"is not beside it in {tmp_path / 'run'}" in out.stderr
+    assert not (tmp_path / "run" / "results.json").exists()
+
+
 def test_phase_timer_adds_to_a_resumed_runs_totals():
     timer = envs.PhaseTimer(["env", "eval"], {"eval": 5.0})
     timer.lap()
