@@ -66,7 +66,9 @@ LABELS = {
     "reparam-m": "Reparam-M",
     "reparam-a": "Reparam-A",
 }
-ABLATIONS = ("reparam-m", "reparam-a")  # below the "Ablations" line of tables 1-2
+# Below the "Ablations" line of tables 1-2: the paper's best CarRacing method is Reparam-M, so there Reparam is
+# the ablation, and the rows follow each table's order.
+ABLATIONS = {"carracing": ("reparam", "reparam-a"), "walker": ("reparam-m", "reparam-a")}
 # results.json "method" -> the paper's name (the reverse baseline calls itself "reverse")
 ALIASES = {"reverse": "reparam-r", "alp-gmm": "alpgmm", "alp_gmm": "alpgmm", "random_sampling": "random"}
 ENV_TITLES = {"carracing": "CarRacing", "walker": "BipedalWalker"}
@@ -129,9 +131,10 @@ def label(method: str) -> str:
     return LABELS.get(method, method)
 
 
-def method_order(methods) -> list[str]:
-    """The paper's order (sweep.METHODS), then any other method names found, alphabetically."""
-    known = [m for m in METHODS if m in methods]
+def method_order(env: str, methods) -> list[str]:
+    """The paper's order (sweep.METHODS, the env's ablations last), then any other method names found, alphabetically."""
+    ablations = ABLATIONS.get(env, ())
+    known = [m for m in METHODS if m in methods and m not in ablations] + [m for m in ablations if m in methods]
     return known + sorted(m for m in methods if m not in METHODS)
 
 
@@ -390,7 +393,7 @@ def build(grid: dict, envs_wanted, methods_wanted, seeds_wanted, n_boot: int, bo
             outside = sorted(m for m in found if m not in methods_wanted)
             if outside:
                 warnings.append(f"{env}: ignored the runs of methods outside --methods: {', '.join(outside)}")
-        methods = method_order(methods_wanted or found)
+        methods = method_order(env, methods_wanted or found)
         seeds = sorted(seeds_wanted) if seeds_wanted else sorted(set().union(*(found[m] for m in methods if m in found)))
         if seeds_wanted:
             outside = sorted({s for m in methods for s in found.get(m, {}) if s not in seeds_wanted})
@@ -441,9 +444,9 @@ def signed(value: float) -> str:
     return "0" if text in ("+0", "-0") else text
 
 
-def first_ablation(s: dict) -> int | None:
+def first_ablation(env: str, s: dict) -> int | None:
     """Index of the first ablation among the rows (one table row per method), where the "ablations" line goes."""
-    return next((i for i, row in enumerate(s["rows"]) if row["method"] in ABLATIONS), None)
+    return next((i for i, row in enumerate(s["rows"]) if row["method"] in ABLATIONS.get(env, ())), None)
 
 
 def row_label(row: dict) -> str:
@@ -477,7 +480,7 @@ def main_table(env: str, s: dict):
         cells = [row_label(row), fmt(row["train_time_min"], "{:.2f}"), pm(row["mean"], row["std"]), fmt(row["episode_std"])]
         cells += [fmt(row["metrics"].get(key), spec) for key, _, spec in METRICS.get(env, [])]
         rows.append(cells)
-    return caption, header, rows, first_ablation(s)
+    return caption, header, rows, first_ablation(env, s)
 
 
 def per_seed_table(env: str, s: dict):
@@ -527,7 +530,7 @@ def by_param_table(env: str, s: dict):
     rows = []
     for row in s["rows"]:
         rows.append([row_label(row), *(fmt(v) for v in row["by_param"])])
-    return caption, header, rows, first_ablation(s)
+    return caption, header, rows, first_ablation(env, s)
 
 
 def selection_table(env: str, s: dict):
@@ -545,7 +548,7 @@ def selection_table(env: str, s: dict):
         sel = row["selection"]
         cells = [fmt(sel["best_step_k"], "{:.0f}"), fmt(sel["eval_best"]), fmt(row["mean"])]
         rows.append([row_label(row), *cells, fmt(sel["eval_best"] - row["mean"], "{:+.1f}"), fmt(sel["eval_last"])])
-    return caption, header, rows, first_ablation(s)
+    return caption, header, rows, first_ablation(env, s)
 
 
 METRICS_NOTE = {  # how our metric columns relate to the paper's (docs/envs.md defines ours)
@@ -582,7 +585,7 @@ def paper_table(env: str, s: dict):
             cells.append(both(fmt(row["metrics"].get(key), spec), paper and paper[4 + k], spec))
         cells.append(both(fmt(ours_time, "{:.2f}"), paper and paper[0], "{:.2f}"))
         rows.append(cells)
-    return caption, header, rows, first_ablation(s)
+    return caption, header, rows, first_ablation(env, s)
 
 
 def orderings_table(env: str, s: dict, n_boot: int, boot_seed: int):
@@ -616,7 +619,7 @@ def orderings_table(env: str, s: dict, n_boot: int, boot_seed: int):
                 {None: "n/a", True: "yes", False: "no"}[c["paper_in_ci"]],
             ]
         rows.append(cells)
-    return caption, header, rows, first_ablation(s)
+    return caption, header, rows, first_ablation(env, s)
 
 
 def markdown(caption: str, header: list, rows: list, first_ablation) -> str:

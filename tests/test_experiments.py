@@ -303,11 +303,22 @@ def test_report_carracing(tmp_path):
     assert rows["vanilla"]["by_param"][5] == 200.0
     assert md_row(out / "paper_carracing.md", "Reparam-M")[1] == f"550 ± {np.std([700, 600, 500, 400]):.0f} / 650 ± 134"
     assert md_row(out / "paper_carracing.md", "Vanilla")[-1].startswith("2.00 / 3.8")  # hours, as the paper gives them
+    assert "*ablations*" not in (out / "paper_carracing.md").read_text()  # Reparam-M is one of table 1's methods
     assert "walker" not in (out / "paper_carracing.md").read_text().lower()  # its caption speaks of CarRacing's columns
     assert md_row(out / "by_param_carracing.md", "Reparam-M")[1:4] == ["700.0", "600.0", "450.0"]
     grid = report.load_runs(tmp_path / "runs", [])
     assert report.curriculum_keys("carracing", summary["envs"]["carracing"], grid) == {"reparam-m": ["upper_"]}
     assert (out / "curriculum_carracing.png").stat().st_size > 1000
+
+
+def test_report_rows_follow_each_papers_table():
+    # Table 1 (CarRacing) has Reparam-M among the methods and Reparam as an ablation; table 2 (walker) the reverse
+    assert report.method_order("carracing", report.METHODS)[-3:] == ["reparam-m", "reparam", "reparam-a"]
+    assert report.method_order("walker", report.METHODS)[-3:] == ["reparam", "reparam-m", "reparam-a"]
+    assert report.method_order("carracing", ["reparam-a", "vanilla", "mine"]) == ["vanilla", "reparam-a", "mine"]
+    rows = [{"method": m} for m in ("vanilla", "reparam-m", "reparam", "reparam-a")]
+    assert report.first_ablation("carracing", {"rows": rows}) == 2
+    assert report.first_ablation("walker", {"rows": rows}) == 1
 
 
 def test_bootstrap_matches_iqm():
