@@ -677,7 +677,7 @@ def plot_eval_curves(env: str, s: dict, grid: dict, path: Path) -> None:
     rows = [r for r in s["rows"] if r["seeds"]]
     cols = min(5, max(1, len(rows)))
     grid_rows = math.ceil(len(rows) / cols)
-    fig = plt.figure(figsize=(3.2 * cols, 4.2 + 2.4 * grid_rows), layout="constrained")
+    fig = plt.figure(figsize=(max(3.2 * cols, 9.0), 4.2 + 2.4 * grid_rows), layout="constrained")  # 9 in: the title
     spec = fig.add_gridspec(1 + grid_rows, cols, height_ratios=[1.8] + [1.0] * grid_rows)
     top = fig.add_subplot(spec[0, :])
     colors = plt.get_cmap("tab10")
@@ -738,7 +738,7 @@ def plot_curriculum(env: str, s: dict, grid: dict, path: Path) -> bool:
         return False
     plt = _pyplot()
     rows = [r for r in s["rows"] if r["method"] in keys]
-    size = (3.6 * space.dim, 2.3 * len(rows) + 0.5)
+    size = (max(3.6 * space.dim, 10.8), 2.3 * len(rows) + 0.5)  # 10.8 in: the title
     fig, axes = plt.subplots(len(rows), space.dim, figsize=size, squeeze=False, layout="constrained")
     for i, row in enumerate(rows):
         runs = [grid[env][row["method"]][seed]["curriculum_curve"] for seed in row["seeds"]]
