@@ -596,6 +596,65 @@ def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
         assert needle in err and err.count("\n") == 1, (argv, err)
 
 
+# -- update_probe -------------------------------------------------------------------------------------------------
+def probe_setup(checkpoint, steps):
+    probe = load_script(ROOT / "experiments" / "update_probe.py")
+    agent, name = probe.load_agent(str(checkpoint))
+    ckpt = envs.load_checkpoint(str(checkpoint))
+    module = probe.load_script(ckpt["args"]["exp_name"])
+    args = module.Args(**{k: v for k, v in ckpt["args"].items() if k in module.Args.__dataclass_fields__})
+    space = envs.param_space(name)
+    batch, _ = probe.rollout(agent, name, space.default, steps, 0, args.gamma, args.gae_lambda, module.compute_gae)
+    return probe, agent, args, batch
+
+
+def test_update_probe_moves_the_policy_only_through_what_each_term_reaches(tiny_checkpoint):
+    import torch
+
+    probe, agent, args, batch = probe_setup(tiny_checkpoint, 32)
+    assert len(batch["x"]) == 32 and torch.allclose(batch["returns"], batch["advantages"] + batch["values"])
+    old = probe.policy(agent, batch)
+    kl = {}
+    for term, lr in (("full", 0.0), ("full", 1e-5), ("full", 1e-3), ("value", 1e-3)):
+        new = probe.update(agent, None, batch, args, term, lr, 2, 0, lambda epoch, new: None)
+        kl[term, lr] = float(torch.distributions.kl_divergence(old, probe.policy(new, batch)).sum(1).mean())
+        if term == "value":  # the walker's actor and critic are separate networks: the value term cannot move the policy
+            assert all(torch.equal(a, b) for a, b in zip(agent.actor_mean.parameters(), new.actor_mean.parameters()))
+            assert not all(torch.equal(a, b) for a, b in zip(agent.critic.parameters(), new.critic.parameters()))
+    assert kl["full", 0.0] == 0.0 and kl["value", 1e-3] == 0.0
+    assert 0 < kl["full", 1e-5] < kl["full", 1e-3]
+    assert probe.shared_grad_norms(agent, batch, torch.arange(8), args)[2] == 0
+
+
+def test_update_probe_value_term_moves_a_policy_that_shares_the_cnn():
+    import torch
+
+    probe, agent, args, batch = probe_setup(ROOT / "results/pretrained/carracing_reparam-m_seed3.pt", 32)
+    g_pg, g_v, n_shared = probe.shared_grad_norms(agent, batch, torch.arange(8), args)
+    assert n_shared == 12 and g_pg > 0 and g_v > 0  # weights and biases of the CNN's 4 layers and the psi MLP's 2
+    new = probe.update(agent, None, batch, args, "value", 1e-4, 1, 0, lambda epoch, new: None)
+    assert torch.equal(new.actor_logstd, agent.actor_logstd)  # no gradient reaches log std from the value term
+    assert float(torch.distributions.kl_divergence(probe.policy(agent, batch), probe.policy(new, batch)).sum(1).mean()) > 0
+
+
+def test_update_probe_prints_and_refuses_bad_input(tiny_checkpoint, capsys):
+    probe = load_script(ROOT / "experiments" / "update_probe.py")
+    assert probe.main([str(tiny_checkpoint), "--steps", "32", "--epochs", "2", "--lr", "0", "--terms", "full"]) == 0
+    out = capsys.readouterr().out
+    assert "32 steps" in out and "Adam fresh" in out and "on the 0 parameter tensors" in out
+    assert "lr 0, full: KL(old || new) mean (median) after each epoch: 0.0000 (0.0000), 0.0000 (0.0000)" in out
+    for argv, needle in (
+        ([str(tiny_checkpoint), "--terms", "both"], "--terms: unknown both"),
+        ([str(tiny_checkpoint), "--steps", "3"], "--steps must be >= the run's 16 minibatches, got 3"),
+        ([str(tiny_checkpoint), "--epochs", "0"], "--epochs must be >= 1"),
+        ([str(tiny_checkpoint), "--params", "2.5", "1.5", "0"], "rho=1.5 is outside its valid range"),
+        (["missing.pt"], "no checkpoint at missing.pt"),
+    ):
+        assert probe.main(argv) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1, (argv, err)
+
+
 # -- bench_eval ---------------------------------------------------------------------------------------------------
 def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint):
     cmd = [sys.executable, str(ROOT / "experiments" / "bench_eval.py"), "--env", "walker", "--repeats", "2"]
