@@ -45,8 +45,9 @@ def load_script(name: str):
     raise envs.UsageError(f"the checkpoint was written by {name}.py, which is not in {ROOT} or {ROOT / 'baselines'}")
 
 
-def load_agent(path: str):
-    """(agent, env name) from a checkpoint of any training script; clear errors for a bad or foreign file."""
+def load_run(path: str):
+    """(agent, env name, the training script's module, its Args, the checkpoint) from a checkpoint of any training
+    script; clear errors for a bad or foreign file."""
     if not os.path.isfile(path):
         raise envs.UsageError(f"no checkpoint at {path}")
     ckpt = envs.load_checkpoint(path)
@@ -68,7 +69,13 @@ def load_agent(path: str):
         agent.load_state_dict(ckpt["agent"])
     except RuntimeError as e:
         raise envs.UsageError(f"{path}: the weights do not fit {type(agent).__name__}: {str(e).splitlines()[0]}") from None
-    return agent.eval(), name
+    return agent.eval(), name, module, args, ckpt
+
+
+def load_agent(path: str):
+    """(agent, env name) from a checkpoint of any training script; clear errors for a bad or foreign file."""
+    agent, name, *_ = load_run(path)
+    return agent, name
 
 
 def write_strip(agent, name: str, pair, path: str, n_frames: int, max_steps: int | None) -> tuple[dict, list[int]]:

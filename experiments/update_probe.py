@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from play import load_agent, load_script  # noqa: E402
+from play import load_run  # noqa: E402
 from torch.distributions import Normal, kl_divergence  # noqa: E402
 
 import envs  # noqa: E402
@@ -45,11 +45,12 @@ def rollout(agent, name: str, psi, n_steps: int, seed: int, gamma: float, gae_la
     values, advantages, returns)."""
     env = gym.make(envs.ENV_IDS[name])
     key = envs.OBS_KEYS[name]
+    as_batch = lambda o: (torch.as_tensor(o[key])[None], torch.as_tensor(o["params"])[None])  # noqa: E731  (x, psi)
     obs, _ = env.reset(seed=seed, options={"params": psi})
     xs, psis, actions, logprobs, values, rewards, dones = [], [], [], [], [], [], []
     done, next_seed = 0.0, seed + 1
     for _ in range(n_steps):
-        x, p = torch.as_tensor(obs[key])[None], torch.as_tensor(obs["params"])[None]
+        x, p = as_batch(obs)
         with torch.no_grad():
             action, logprob, _, value = agent.get_action_and_value(x, p)
         xs.append(x[0]), psis.append(p[0]), actions.append(action[0]), logprobs.append(logprob[0]), values.append(value[0, 0])
@@ -59,14 +60,14 @@ def rollout(agent, name: str, psi, n_steps: int, seed: int, gamma: float, gae_la
         )
         if truncated and not terminated:  # a time limit is not a terminal state: bootstrap, as the scripts do
             with torch.no_grad():
-                reward += gamma * agent.get_value(torch.as_tensor(obs[key])[None], torch.as_tensor(obs["params"])[None]).item()
+                reward += gamma * agent.get_value(*as_batch(obs)).item()
         rewards.append(float(reward))
         done = float(terminated or truncated)
         if done:
             obs, _ = env.reset(seed=next_seed, options={"params": psi})
             next_seed += 1
     with torch.no_grad():
-        next_value = agent.get_value(torch.as_tensor(obs[key])[None], torch.as_tensor(obs["params"])[None]).reshape(1, 1)
+        next_value = agent.get_value(*as_batch(obs)).reshape(1, 1)
     env.close()
     col = lambda v: torch.as_tensor(np.array(v), dtype=torch.float32)[:, None]  # noqa: E731  (steps, 1 env)
     values_t = torch.stack(values)[:, None]
@@ -150,10 +151,7 @@ def main(argv=None) -> int:
         bad = [t for t in cli.terms if t not in TERMS]
         if bad:
             raise envs.UsageError(f"--terms: unknown {', '.join(bad)} (choose from {', '.join(TERMS)})")
-        agent, name = load_agent(cli.checkpoint)
-        ckpt = envs.load_checkpoint(cli.checkpoint)
-        module = load_script(ckpt["args"].get("exp_name", ""))
-        args = module.Args(**{k: v for k, v in ckpt["args"].items() if k in module.Args.__dataclass_fields__})
+        agent, name, module, args, ckpt = load_run(cli.checkpoint)
         steps = args.batch_size if cli.steps is None else cli.steps
         epochs = args.update_epochs if cli.epochs is None else cli.epochs
         if steps < args.num_minibatches:

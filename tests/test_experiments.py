@@ -599,10 +599,7 @@ def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
 # -- update_probe -------------------------------------------------------------------------------------------------
 def probe_setup(checkpoint, steps):
     probe = load_script(ROOT / "experiments" / "update_probe.py")
-    agent, name = probe.load_agent(str(checkpoint))
-    ckpt = envs.load_checkpoint(str(checkpoint))
-    module = probe.load_script(ckpt["args"]["exp_name"])
-    args = module.Args(**{k: v for k, v in ckpt["args"].items() if k in module.Args.__dataclass_fields__})
+    agent, name, module, args, _ = probe.load_run(str(checkpoint))
     space = envs.param_space(name)
     batch, _ = probe.rollout(agent, name, space.default, steps, 0, args.gamma, args.gae_lambda, module.compute_gae)
     return probe, agent, args, batch
