@@ -7,10 +7,11 @@ checkpoint, then the training scripts' update applied to copies of the agent, wi
 The rollout: --steps env steps of the checkpoint's stochastic policy in one env at psi --params (default: the
 env's default), episodes seeded from --seed, a truncation bootstrapped with gamma V(final observation), GAE as
 in the scripts. The update: the scripts' (their shared PPO block) with the checkpoint's own settings (epochs,
-minibatches, clip, vf_coef, max_grad_norm, advantage normalisation; --lr, --epochs override): the clipped
-surrogate plus vf_coef x the value MSE, the gradient norm clipped, Adam with the checkpoint's own state where it
-has one (a last.pt) and a fresh one otherwise (a best.pt holds the weights only; a fresh Adam's first steps are
-about lr per weight, larger than a warm one's). --terms picks the loss: ``full``, ``value`` (vf_coef x the MSE
+minibatches, clip, vf_coef, max_grad_norm, advantage normalisation, value clipping; --lr, --epochs, --clip-vloss
+override): the clipped surrogate plus vf_coef x the value MSE (or, with --clip-vloss, the larger of it and the
+error of the value clipped to within clip of the rollout's), the gradient norm clipped, Adam with the
+checkpoint's own state where it has one (a last.pt) and a fresh one otherwise (a best.pt holds the weights only;
+a fresh Adam's first steps are about lr per weight, larger than a warm one's). --terms picks the loss: ``full``, ``value`` (vf_coef x the MSE
 only: it moves the policy only through parameters the actor shares with the critic) or ``policy`` (the
 surrogate only). Printed per epoch: the exact KL(old || new) of the Gaussian policy on the rollout's
 observations (mean and median over them); after the update, the mean absolute change of the action mean, the
@@ -88,15 +89,19 @@ def policy(agent, batch) -> Normal:
 
 
 def loss_terms(agent, batch, idx, args):
-    """The scripts' clipped surrogate and value MSE on the minibatch idx."""
+    """The scripts' clipped surrogate and value error (clipped with the run's --clip-vloss) on the minibatch idx."""
     _, newlogprob, _, newvalue = agent.get_action_and_value(batch["x"][idx], batch["psi"][idx], batch["actions"][idx])
     ratio = (newlogprob - batch["logprobs"][idx]).exp()
     adv = batch["advantages"][idx]
     if args.norm_adv:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     pg_loss = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
-    v_loss = ((newvalue.view(-1) - batch["returns"][idx]) ** 2).mean()
-    return pg_loss, args.vf_coef * v_loss
+    newvalue, returns, values = newvalue.view(-1), batch["returns"][idx], batch["values"][idx]
+    v_loss = (newvalue - returns) ** 2
+    if args.clip_vloss:  # the scripts' --clip-vloss: the larger of the plain and the clipped error
+        v_clipped = values + torch.clamp(newvalue - values, -args.clip_coef, args.clip_coef)
+        v_loss = torch.max(v_loss, (v_clipped - returns) ** 2)
+    return pg_loss, args.vf_coef * v_loss.mean()
 
 
 def shared_grad_norms(agent, batch, idx, args) -> tuple[float, float, int]:
@@ -142,6 +147,9 @@ def parse_args(argv):
     parser.add_argument("--terms", nargs="+", default=list(TERMS), help=f"loss terms to apply alone: {', '.join(TERMS)}")
     parser.add_argument("--lr", type=float, nargs="+", default=None, help="learning rates (default: the run's)")
     parser.add_argument("--epochs", type=int, default=None, help="epochs of the update (default: the run's)")
+    parser.add_argument(
+        "--clip-vloss", choices=("run", "on", "off"), default="run", help="the value loss's clipping (default: the run's)"
+    )
     return parser.parse_args(argv)
 
 
@@ -154,6 +162,8 @@ def main(argv=None) -> int:
         agent, name, module, args, ckpt = load_run(cli.checkpoint)
         steps = args.batch_size if cli.steps is None else cli.steps
         epochs = args.update_epochs if cli.epochs is None else cli.epochs
+        if cli.clip_vloss != "run":
+            args.clip_vloss = cli.clip_vloss == "on"
         if steps < args.num_minibatches:
             raise envs.UsageError(f"--steps must be >= the run's {args.num_minibatches} minibatches, got {steps}")
         if epochs < 1 or any(lr < 0 for lr in cli.lr or []):
@@ -179,7 +189,8 @@ def main(argv=None) -> int:
 
     adam = "from the checkpoint" if optimizer_state else "fresh"
     print(f"{cli.checkpoint}: {name}, psi {fmt(psi)}, {steps} steps (reward {total:.1f})")
-    print(f"  return mean {batch['returns'].mean():.2f}, value error rms {value_err(agent):.2f}; Adam {adam}")
+    clip = f"value loss clipped at +-{args.clip_coef:g}" if args.clip_vloss else "value loss unclipped"
+    print(f"  return mean {batch['returns'].mean():.2f}, value error rms {value_err(agent):.2f}; Adam {adam}; {clip}")
     print(f"  policy: mean |action mean| {fmt(old.loc.abs().mean(0))}, std {fmt(old.scale[0])}")
     print(f"  first minibatch, on the {n_shared} parameter tensors both terms reach: |grad| surrogate {g_pg:.3g}, ", end="")
     print(f"vf_coef x MSE {g_v:.3g}")

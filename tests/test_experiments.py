@@ -634,6 +634,35 @@ def test_update_probe_value_term_moves_a_policy_that_shares_the_cnn():
     assert float(torch.distributions.kl_divergence(probe.policy(agent, batch), probe.policy(new, batch)).sum(1).mean()) > 0
 
 
+def test_update_probe_clips_the_value_loss_only_where_asked(tiny_checkpoint, capsys):
+    import copy
+
+    import torch
+
+    probe, agent, args, batch = probe_setup(tiny_checkpoint, 32)
+    idx = torch.arange(16)
+    clipped = copy.copy(args)
+    clipped.clip_vloss = True
+    with torch.no_grad():
+        _, plain = probe.loss_terms(agent, batch, idx, args)
+        _, same = probe.loss_terms(agent, batch, idx, clipped)
+    assert torch.allclose(plain, same)  # the agent has not moved from the rollout's values: nothing to clip
+    # as if each value had moved by 1 towards its return since the rollout: the clipped loss counts a move of 0.2
+    toward = torch.sign(batch["returns"] - batch["values"])
+    moved = dict(batch, values=batch["values"] - toward)
+    with torch.no_grad():
+        _, bound = probe.loss_terms(agent, moved, idx, clipped)
+        new = agent.get_value(batch["x"][idx], batch["psi"][idx]).view(-1)
+    old, ret = moved["values"][idx], batch["returns"][idx]
+    expected = ((old + args.clip_coef * toward[idx] - ret) ** 2).mean() * args.vf_coef
+    assert torch.allclose(bound, expected) and float(bound) > float(plain) > 0
+    assert torch.allclose(plain, ((new - ret) ** 2).mean() * args.vf_coef)
+    assert probe.main([str(tiny_checkpoint), "--steps", "32", "--epochs", "1", "--terms", "value", "--clip-vloss", "on"]) == 0
+    assert "value loss clipped at +-0.2" in capsys.readouterr().out
+    assert probe.main([str(tiny_checkpoint), "--steps", "32", "--epochs", "1", "--terms", "value"]) == 0
+    assert "value loss unclipped" in capsys.readouterr().out
+
+
 def test_update_probe_prints_and_refuses_bad_input(tiny_checkpoint, capsys):
     probe = load_script(ROOT / "experiments" / "update_probe.py")
     assert probe.main([str(tiny_checkpoint), "--steps", "32", "--epochs", "2", "--lr", "0", "--terms", "full"]) == 0
