@@ -11,12 +11,12 @@ minibatches, clip, vf_coef, max_grad_norm, advantage normalisation, value clippi
 override): the clipped surrogate plus vf_coef x the value MSE (or, with --clip-vloss, the larger of it and the
 error of the value clipped to within clip of the rollout's), the gradient norm clipped, Adam with the
 checkpoint's own state where it has one (a last.pt) and a fresh one otherwise (a best.pt holds the weights only;
-a fresh Adam's first steps are about lr per weight, larger than a warm one's). --terms picks the loss: ``full``, ``value`` (vf_coef x the MSE
-only: it moves the policy only through parameters the actor shares with the critic) or ``policy`` (the
-surrogate only). Printed per epoch: the exact KL(old || new) of the Gaussian policy on the rollout's
-observations (mean and median over them); after the update, the mean absolute change of the action mean, the
-change of log std, and the value error; and, at the first minibatch, the gradient norms of the two terms on
-the parameters they share.
+a fresh Adam's first steps are about lr per weight, larger than a warm one's). --terms picks the loss:
+``full``, ``value`` (vf_coef x the MSE only: it moves the policy only through parameters the actor shares with
+the critic) or ``policy`` (the surrogate only). Printed per epoch: the exact KL(old || new) of the Gaussian
+policy on the rollout's observations (mean and median over them); after the update, the mean absolute change of
+the action mean, the change of log std, and the value error; and, at the first minibatch, the gradient norms of
+the two terms on the parameters they share.
 """
 
 from __future__ import annotations
