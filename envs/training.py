@@ -59,6 +59,23 @@ def check_args(args, curriculum_checks: Callable[[Any, int], Iterable[tuple[str,
     for message, ok, value in checks:
         if not ok:
             raise UsageError(f"{message.replace('_', '-')}, got {value}")
+    if getattr(args, "bf16", False) and bf16_is_emulated(args):
+        print(
+            "warning: --bf16 on a CPU without bfloat16 units (no AVX512-BF16, no AMX): emulated, the CNN runs many "
+            "times slower than in fp32 (docs/performance.md)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+def bf16_is_emulated(args) -> bool:
+    """Whether bfloat16 would be emulated: the run is not on a GPU and the CPU has neither AVX512-BF16 nor AMX
+    (torch's detection)."""
+    import torch
+
+    if getattr(args, "cuda", False) and torch.cuda.is_available():
+        return False
+    return not (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
 def stop_on_signals() -> list:

@@ -322,6 +322,23 @@ def test_bad_curriculum_arguments_are_one_clear_line(bl, name, env, bad, needle)
     assert needle in str(e.value) and "\n" not in str(e.value)
 
 
+@pytest.mark.parametrize(
+    "avx512_bf16, amx, cuda, warned",
+    [(False, False, False, True), (True, False, False, False), (False, True, False, False), (False, False, True, False)],
+)
+def test_bf16_warns_where_it_would_be_emulated(bl, monkeypatch, capsys, avx512_bf16, amx, cuda, warned):
+    import torch
+
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    m = bl["vanilla"]
+    for bf16 in (False, True):
+        envs.check_args(m.Args(env="carracing", bf16=bf16, cuda=True), m.curriculum_checks)
+        err = capsys.readouterr().err
+        assert ("warning: --bf16 on a CPU without bfloat16 units" in err) is (bf16 and warned), err
+
+
 def test_bad_curriculum_argument_exits_2_with_one_line(tmp_path):
     out = run_script(
         ROOT / "baselines" / "manual.py", ["--env", "walker", "--manual-fraction", "2"], tmp_path, "x", check=False

@@ -65,7 +65,7 @@ def test_curriculum_defaults_are_the_papers(rc):
         (["--beta", "0.0", *FAST_CNN], "reparam"),
         # the user's command on the default AsyncVectorEnv (the only CarRacing training run of the suite with it)
         (["--beta", "1.0", "--update-epochs", "1", "--num-minibatches", "2", "--torch-threads", "1"], "reparam-m"),
-        (["--bidirectional", "--bf16", *FAST_CNN], "reparam-a"),  # and the bfloat16 CNN
+        (["--bidirectional", *FAST_CNN], "reparam-a"),
     ],
 )
 def test_smoke(tmp_path, extra, method):
@@ -86,6 +86,19 @@ def test_smoke(tmp_path, extra, method):
         where = f"sign of the step of {sp.names} at {step}: {prev} -> {summary}"
         np.testing.assert_array_equal(np.sign(bound - prev), moved, err_msg=where)
         prev = bound
+
+
+def test_bf16_run_end_to_end_and_its_warning_on_a_cpu_without_bf16(tmp_path):
+    """--bf16 through the whole script: rollout, update, curriculum, evaluation, test. Small, because where the CPU
+    has no bfloat16 units (an AVX2-only CPU) autocast emulates it, many times slower, and the script says so."""
+    tiny = ["--total-timesteps", "200", "--num-envs", "2", "--num-steps", "50", "--n-critic-samples", "100"]
+    tiny += ["--eval-freq", "100", "--eval-episodes", "1", "--test-episodes", "1", "--max-episode-steps", "50"]
+    tiny += ["--eval-envs", "1", "--beta", "1.0", "--bf16", *FAST_CNN]
+    out = run_script(SCRIPT, tiny, tmp_path, "run")
+    results = check_run(tmp_path / "run", "carracing", "reparam-m", [100, 200], 1)
+    assert results["args"]["bf16"] is True and np.isfinite(results["test"]["mean"])
+    emulated = not (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    assert ("warning: --bf16 on a CPU without bfloat16 units" in out.stderr) is emulated, out.stderr[-2000:]
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path):
