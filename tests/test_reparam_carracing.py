@@ -88,7 +88,7 @@ def test_smoke(tmp_path, extra, method):
         prev = bound
 
 
-def test_bf16_run_end_to_end_and_its_warning_on_a_cpu_without_bf16(tmp_path):
+def test_bf16_run_end_to_end_and_its_warning_on_a_cpu_without_bf16(rc, tmp_path):
     """--bf16 through the whole script: rollout, update, curriculum, evaluation, test. Small, because where the CPU
     has no bfloat16 units (an AVX2-only CPU) autocast emulates it, many times slower, and the script says so."""
     tiny = ["--total-timesteps", "200", "--num-envs", "2", "--num-steps", "50", "--n-critic-samples", "100"]
@@ -97,7 +97,7 @@ def test_bf16_run_end_to_end_and_its_warning_on_a_cpu_without_bf16(tmp_path):
     out = run_script(SCRIPT, tiny, tmp_path, "run")
     results = check_run(tmp_path / "run", "carracing", "reparam-m", [100, 200], 1)
     assert results["args"]["bf16"] is True and np.isfinite(results["test"]["mean"])
-    emulated = not (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    emulated = envs.training.bf16_is_emulated(rc.Args(bf16=True))  # the run's own device: the CPU (no --cuda)
     assert ("warning: --bf16 on a CPU without bfloat16 units" in out.stderr) is emulated, out.stderr[-2000:]
 
 
