@@ -47,6 +47,7 @@ from envs.training import (
     check_args,
     default_signals,
     leave_signals_to_parent,
+    machine,
     open_run,
     print_progress,
     stop_on_signals,
@@ -67,4 +68,4 @@ __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agen
 __all__ += ["record_gif", "final_test", "resume_args"]
 __all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint"]
 __all__ += ["PhaseTimer", "UsageError", "check_args", "default_signals", "open_run", "print_progress"]
-__all__ += ["leave_signals_to_parent", "stop_on_signals"]
+__all__ += ["leave_signals_to_parent", "machine", "stop_on_signals"]

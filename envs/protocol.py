@@ -470,7 +470,7 @@ def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, 
         best_step=best["global_step"],
         test=test,
         test_episodes=records,
-        extra={**extra, "test_time_s": time.time() - t0},
+        extra={**extra, "machines": progress.get("machines", []), "test_time_s": time.time() - t0},
     )
     print(f"test on {test['n']} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")
     print(f"results: {path}")

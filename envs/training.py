@@ -78,6 +78,31 @@ def bf16_is_emulated(args) -> bool:
     return not (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
+def machine(step: int, device) -> dict:
+    """The machine that trains a run from ``step`` on: a row of results.json's ``extra.machines``, one per process
+    (a resumed run adds one), so that a run's training time can be read against the CPUs it ran on."""
+    import platform
+
+    import torch
+
+    cpuinfo = {}
+    try:  # the first processor's block: the CPU's name, and its family and model as lscpu shows them
+        for line in open("/proc/cpuinfo").read().split("\n\n")[0].splitlines():
+            key, _, value = line.partition(":")
+            cpuinfo[key.strip()] = value.strip()
+    except OSError:
+        pass
+    return {
+        "from_step": int(step),
+        "started_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+        "cpu": cpuinfo.get("model name") or platform.processor() or platform.machine(),
+        "cpu_family_model": [cpuinfo.get("cpu family"), cpuinfo.get("model")],
+        "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "gpu": torch.cuda.get_device_name(device) if torch.device(device).type == "cuda" else None,
+    }
+
+
 def stop_on_signals() -> list:
     """The first Ctrl-C (SIGINT) or SIGTERM (``kill``, a cluster's pre-emption notice): the loop finishes its update,
     writes last.pt and exits with 128 + the signal's number (the list holds it). A second Ctrl-C stops at once."""

@@ -1,6 +1,8 @@
 """baselines/{vanilla,random_sampling,manual,frontier,reverse}.py: the curriculum rules, state round trips, env defaults,
 bad input, and a smoke run of every script on both envs."""
 
+import os
+import shutil
 import sys
 
 import numpy as np
@@ -337,6 +339,18 @@ def test_bf16_warns_where_it_would_be_emulated(bl, monkeypatch, capsys, avx512_b
         envs.check_args(m.Args(env="carracing", bf16=bf16, cuda=True), m.curriculum_checks)
         err = capsys.readouterr().err
         assert ("warning: --bf16 on a CPU without bfloat16 units" in err) is (bf16 and warned), err
+
+
+@pytest.mark.skipif(shutil.which("lscpu") is None, reason="needs lscpu to compare with")
+def test_machine_names_the_cpu_as_lscpu_does():
+    import subprocess
+
+    out = subprocess.run(["lscpu"], capture_output=True, text=True, env={**os.environ, "LC_ALL": "C"}).stdout
+    lscpu = {k.strip(): v.strip() for k, _, v in (line.partition(":") for line in out.splitlines())}
+    row = envs.machine(5000, "cpu")
+    assert row["from_step"] == 5000 and row["gpu"] is None and 1 <= row["cpus"] <= os.cpu_count()
+    assert row["cpu"] == lscpu["Model name"] and row["cpu_family_model"] == [lscpu.get("CPU family"), lscpu.get("Model")]
+    assert row["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
 
 
 def test_bad_curriculum_argument_exits_2_with_one_line(tmp_path):

@@ -169,7 +169,8 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     args = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1"]
     run(args, tmp_path, "whole")
     last = kill_after_first_checkpoint(SCRIPT, args, tmp_path, "killed")
-    saved_timers = torch.load(last, weights_only=False)["progress"]["timers_s"]
+    saved = torch.load(last, weights_only=False)
+    saved_timers, saved_step = saved["progress"]["timers_s"], saved["global_step"]
     out = run(["--resume", str(last)], tmp_path, "ignored-on-resume")  # no --total-timesteps: the run's own 4000
     assert "resumed" in out.stdout
     whole = envs.read_results(tmp_path / "whole" / "results.json")
@@ -180,6 +181,12 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     assert resumed["curriculum_curve"][-1][0] == 4000
     # the phase times go on from the checkpoint's: results.json times the whole run, not only its last process
     assert saved_timers["update"] > 0 and all(resumed["extra"]["timers_s"][k] > v for k, v in saved_timers.items())
+    # each process names the machine it trained on from the step it started at
+    assert [m["from_step"] for m in whole["extra"]["machines"]] == [0]
+    assert [m["from_step"] for m in resumed["extra"]["machines"]] == [0, saved_step] and 0 < saved_step < 4000
+    here = envs.machine(0, "cpu")
+    for row in resumed["extra"]["machines"]:
+        assert row["cpu"] == here["cpu"] and row["cpus"] == here["cpus"] >= 1 and row["gpu"] is None
 
 
 def test_a_run_stopped_in_its_final_test_resumes_to_the_test_alone(tmp_path):
@@ -194,6 +201,7 @@ def test_a_run_stopped_in_its_final_test_resumes_to_the_test_alone(tmp_path):
     for key in ("eval_curve", "curriculum_curve", "best_step", "test_episodes", "train_time_s"):
         assert resumed[key] == whole[key], key
     assert resumed["extra"]["timers_s"] == whole["extra"]["timers_s"] and whole["extra"]["timers_s"]["update"] > 0
+    assert [m["from_step"] for m in resumed["extra"]["machines"]] == [0, 2000]  # the test's own process adds a row
 
 
 def test_resume_without_best_pt_is_a_clear_error_before_training(tmp_path):
