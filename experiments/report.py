@@ -566,8 +566,8 @@ def paper_table(env: str, s: dict):
         f"(ours / paper). Reward: mean over seeds of each seed's mean test return ± mean over seeds of its standard "
         f"deviation over the test episodes, the paper's convention (our std over seeds is in the main table). IQM: mean "
         f"over seeds of each seed's IQM, with our 95% bootstrap CI; the paper's from its per-seed table. Training time "
-        f"in {unit}, on different hardware: ours is the wall clock of training, without the final test, on the machine "
-        f"named in docs/performance.md. {METRICS_NOTE[env]} {episodes_note(s)}."
+        f"in {unit}, on different hardware: ours is the wall clock of training, without the final test, on 2-vCPU VMs "
+        f"whose speed differs (docs/performance.md). {METRICS_NOTE[env]} {episodes_note(s)}."
     )
     header = ["method", "reward", "IQM [95% CI]", *(title for _, title, _ in METRICS[env]), f"training time ({unit})"]
     rows = []
