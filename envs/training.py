@@ -87,11 +87,13 @@ def machine(step: int, device) -> dict:
 
     cpuinfo = {}
     try:  # the first processor's block: the CPU's name, and its family and model as lscpu shows them
-        for line in open("/proc/cpuinfo").read().split("\n\n")[0].splitlines():
-            key, _, value = line.partition(":")
-            cpuinfo[key.strip()] = value.strip()
-    except OSError:
-        pass
+        with open("/proc/cpuinfo") as f:
+            first = f.read().split("\n\n")[0]
+    except OSError:  # not Linux
+        first = ""
+    for line in first.splitlines():
+        key, _, value = line.partition(":")
+        cpuinfo[key.strip()] = value.strip()
     return {
         "from_step": int(step),
         "started_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
