@@ -85,6 +85,8 @@ def machine(step: int, device) -> dict:
 
     import torch
 
+    from envs.protocol import _cores  # lazily: envs.protocol is imported after this module
+
     cpuinfo = {}
     try:  # the first processor's block: the CPU's name, and its family and model as lscpu shows them
         with open("/proc/cpuinfo") as f:
@@ -99,7 +101,7 @@ def machine(step: int, device) -> dict:
         "started_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
         "cpu": cpuinfo.get("model name") or platform.processor() or platform.machine(),
         "cpu_family_model": [cpuinfo.get("cpu family"), cpuinfo.get("model")],
-        "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "cpus": _cores(),
         "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "gpu": torch.cuda.get_device_name(device) if torch.device(device).type == "cuda" else None,
     }

@@ -329,8 +329,6 @@ def test_bad_curriculum_arguments_are_one_clear_line(bl, name, env, bad, needle)
     [(False, False, False, True), (True, False, False, False), (False, True, False, False), (False, False, True, False)],
 )
 def test_bf16_warns_where_it_would_be_emulated(bl, monkeypatch, capsys, avx512_bf16, amx, cuda, warned):
-    import torch
-
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
