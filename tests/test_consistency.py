@@ -33,7 +33,8 @@ SHARED_FIELDS = (
 )
 SAME_DEFAULT_FIELDS = ("max_episode_steps",)  # same annotation and default; the docstring names the env's time limit
 # Args fields whose default depends on the env: a Reparam script's default, a baseline's ENV_DEFAULTS[env] (and None
-# in its Args); curriculum_lr_ratio only where a baseline's ENV_DEFAULTS has one (frontier, reverse)
+# in its Args); curriculum_lr_ratio only where a baseline's ENV_DEFAULTS has one (frontier, reverse), and where the
+# Reparam script's default is None, its RULE_DEFAULTS["paper"] (the paper's bound rule)
 ENV_FIELDS = ("env_id", "learning_rate", "async_envs", "torch_threads")
 OPTIONAL_ENV_FIELDS = ("curriculum_lr_ratio",)
 DELIBERATE = {("vanilla.py", "carracing", "learning_rate"): 6e-4}  # pinned, not the Reparam default (README: vanilla.py)
@@ -107,6 +108,18 @@ def env_defaults(path: Path) -> dict[str, dict[str, ast.expr]]:
         assert all(isinstance(k, ast.Constant) for k in entries.keys), f"{path.name}: ENV_DEFAULTS[{env.value!r}] keys"
         out[env.value] = {k.value: v for k, v in zip(entries.keys, entries.values)}
     return out
+
+
+def paper_rule_defaults(path: Path) -> dict[str, str]:
+    """A Reparam script's module-level RULE_DEFAULTS["paper"] = {field: literal}, as repr text."""
+    _, tree = parse(path)
+    found = [
+        node.value
+        for node in tree.body
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "RULE_DEFAULTS" for t in node.targets)
+    ]
+    assert len(found) == 1, f"{path.name} needs one module-level RULE_DEFAULTS = {{...}}"
+    return {k: repr(v) for k, v in ast.literal_eval(found[0])["paper"].items()}
 
 
 def diff(a: str, b: str, name_a: str, name_b: str, limit: int = 40) -> str:
@@ -221,6 +234,8 @@ def test_env_defaults_are_the_reparam_scripts_defaults(script):
             value = literal_text(entries[name])
             pinned = DELIBERATE.get((script.name, env, name))
             expected = repr(pinned) if pinned is not None else reparam_fields[name].default
+            if expected == "None" and name in OPTIONAL_ENV_FIELDS:
+                expected = paper_rule_defaults(reparam).get(name, expected)
             source = "pinned in this test" if pinned is not None else f"{reparam.name}'s Args default"
             if value != expected:
                 problems.append(f"ENV_DEFAULTS[{env!r}][{name!r}] = {value}, but {expected} ({source})")

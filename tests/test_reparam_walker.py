@@ -102,6 +102,80 @@ def test_bidirectional_may_lower_and_bounds_are_clipped(rp):
     np.testing.assert_array_equal(huge_up[:2], psi_min[:2])  # and at psi_min
 
 
+# -- the normalized bound rule ---------------------------------------------------------------------------------
+class ToyCritic:
+    """V(x, psi) = sum_j w_j sin(3 u_j + x_j) with u = (psi - low) / width: its gradient's sign varies with x and u."""
+
+    def __init__(self, low, width, scale=1.0):
+        self.low, self.width, self.scale = torch.tensor(low), torch.tensor(width), scale
+        self.w = torch.tensor([-2.0, 0.7, -0.05])
+
+    def get_value(self, x, psi):
+        u = (psi - self.low) / self.width
+        return self.scale * (self.w * torch.sin(3 * u + x[:, :3])).sum(1, keepdim=True)
+
+
+def u_trajectory(rp, rule, width_factor=1.0, value_scale=1.0, updates=60, **kw):
+    """The bound in [0, 1] coordinates after each of `updates` updates on ToyCritic, the walker's range for f widened
+    `width_factor` times (psi_max and psi_0 with it)."""
+    cur = rp.Curriculum(rp.Args(seed=0, bound_rule=rule, **kw))
+    cur.psi_max = cur.psi_max.copy()
+    width = cur.psi_max - cur.psi_min
+    width[0] *= width_factor
+    u0 = (cur.psi_t - cur.psi_min) / (cur.psi_max - cur.psi_min)
+    cur.psi_max = cur.psi_min + width
+    cur.psi_t = cur.psi_prev = cur.psi_min + u0 * width
+    critic = ToyCritic(cur.psi_min.astype(np.float32), width.astype(np.float32), value_scale)
+    x = torch.randn(1000, 24, generator=torch.Generator().manual_seed(0))
+    out = []
+    for it in range(1, updates + 1):
+        cur.update(critic, x, None, it, updates)
+        out.append((cur.psi_t - cur.psi_min) / width)
+    return np.array(out)
+
+
+def test_normalized_rule_does_not_depend_on_units_or_the_scale_of_v(rp):
+    base = u_trajectory(rp, "normalized")
+    assert base[-1, 0] > base[0, 0] + 0.01  # f moved (else the test would be empty)
+    np.testing.assert_allclose(u_trajectory(rp, "normalized", width_factor=100.0), base, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(u_trajectory(rp, "normalized", value_scale=1000.0), base, rtol=0, atol=1e-6)
+    # the paper's raw-unit step is not so: a 100x wider f moves 10^4 times slower as a fraction of its range
+    paper, paper_wide = u_trajectory(rp, "paper"), u_trajectory(rp, "paper", width_factor=100.0)
+    assert paper[-1, 0] - paper[0, 0] > 100 * (paper_wide[-1, 0] - paper_wide[0, 0])
+
+
+@pytest.mark.parametrize("bidirectional", [False, True])
+def test_normalized_rule_moves_no_bound_by_more_than_a_tenth_of_its_range(rp, bidirectional):
+    kw = dict(curriculum_lr=50.0, bidirectional=bidirectional)  # a lr that would jump without the cap
+    u = u_trajectory(rp, "normalized", value_scale=1e6, **kw)
+    steps = np.abs(np.diff(u, axis=0))
+    assert steps.max() <= rp.MAX_STEP + 1e-12 and steps.max() > 0.05
+    assert np.all(u >= 0) and np.all(u <= 1)
+
+
+def test_normalized_step_with_a_steady_gradient(rp):
+    psi_min, psi_max = np.array([2.0, 0.0, 0.0]), np.array([3.0, 0.2, 0.01])
+    psi_t, g = np.array([2.5, 0.05, 0.004]), np.array([-4.0, 3.0, -0.001])
+    lr = np.full(3, 0.01)
+    new = rp.normalized_bound_step(psi_t, g, g**2, lr, 2.0, psi_min, psi_max, bidirectional=False)
+    u, u_new = (psi_t - psi_min) / (psi_max - psi_min), (new - psi_min) / (psi_max - psi_min)
+    # |g| = its RMS: each bound whose g < 0 moves by lr / alpha_t * eta of its range, whatever the size of g
+    np.testing.assert_allclose(u_new[[0, 2]], u[[0, 2]] + 0.005 * u[[0, 2]])
+    assert new[1] == psi_t[1]
+    assert (
+        rp.normalized_bound_step(psi_t, np.zeros(3), np.zeros(3), lr, 1.0, psi_min, psi_max, False).tolist() == psi_t.tolist()
+    )
+
+
+def test_rule_defaults(rp):
+    paper, norm = rp.Args(), rp.Args(bound_rule="normalized")
+    assert (paper.curriculum_lr, paper.curriculum_lr_ratio) == (2e-4, (2.0, 4.0, 1.0))
+    assert (norm.curriculum_lr, norm.curriculum_lr_ratio) == (0.01, (1.0, 1.0, 1.0))
+    assert rp.Args(bound_rule="normalized", curriculum_lr=0.02).curriculum_lr == 0.02
+    with pytest.raises(envs.UsageError, match="--bound-rule must be one of"):
+        rp.Args(bound_rule="raw")
+
+
 def test_curriculum_update_only_moves_psi_t(rp):
     args = rp.Args(seed=0)
     agent = walker_agent(rp)
@@ -119,12 +193,17 @@ def test_curriculum_update_only_moves_psi_t(rp):
     assert np.all(samples >= sp.low) and np.all(samples <= cur.psi_t)
 
 
-def test_curriculum_state_round_trip(rp):
-    cur = rp.Curriculum(rp.Args(seed=3))
-    cur.update(walker_agent(rp), torch.randn(1000, 24), None, 1, 10)
-    other = rp.Curriculum(rp.Args(seed=99))
+@pytest.mark.parametrize("rule", ["paper", "normalized"])
+def test_curriculum_state_round_trip(rp, rule):
+    agent, x = walker_agent(rp), torch.randn(1000, 24)
+    cur = rp.Curriculum(rp.Args(seed=3, bound_rule=rule))
+    cur.update(agent, x, None, 1, 10)
+    other = rp.Curriculum(rp.Args(seed=99, bound_rule=rule))
     other.load_state_dict(cur.state_dict())
     np.testing.assert_array_equal(other.sample(5), cur.sample(5))
+    np.testing.assert_array_equal(other.psi_t, cur.psi_t)
+    cur.update(agent, x, None, 2, 10)
+    other.update(agent, x, None, 2, 10)  # the running RMS of the normalized rule is part of the state
     np.testing.assert_array_equal(other.psi_t, cur.psi_t)
 
 
@@ -166,7 +245,7 @@ def test_same_seed_same_result(tmp_path):
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path):
-    args = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1"]
+    args = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1", "--bound-rule", "normalized"]
     run(args, tmp_path, "whole")
     last = kill_after_first_checkpoint(SCRIPT, args, tmp_path, "killed")
     saved = torch.load(last, weights_only=False)
@@ -231,6 +310,7 @@ def test_phase_timer_adds_to_a_resumed_runs_totals():
         (["--curriculum-lr-ratio", "1", "2"], "--curriculum-lr-ratio needs 3"),
         (["--init-bound", "2.5", "0.5", "0.0"], "rho=0.5 is outside the curriculum range [0, 0.2]"),
         (["--beta", "-1"], "--beta must be >= 0"),
+        (["--bound-rule", "normalized", "--curriculum-lr", "0"], "--curriculum-lr must be > 0, got 0.0"),
     ],
 )
 def test_bad_cli_input_is_one_clear_line(tmp_path, bad, needle):
