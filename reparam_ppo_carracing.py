@@ -89,10 +89,14 @@ class Args:
     """if toggled, the Nature CNN runs in bfloat16 (autocast; weights and optimizer state stay fp32; docs/performance.md)"""
 
     # Curriculum arguments (paper §4.2 "Curriculum Critic", table 3)
-    curriculum_lr: float = 2e-4
-    """the curriculum ("critic") learning rate lr"""
-    curriculum_lr_ratio: tuple[float, ...] = (1.0, 8.0)
-    """per-parameter multipliers of the curriculum lr, kappa:p (lr_j = curriculum_lr * ratio_j)"""
+    bound_rule: Literal["paper", "normalized"] = "paper"
+    """the bound step: paper (in raw units, as the paper writes it) or normalized (in each parameter's [0, 1]
+    coordinates, scaled by the gradient's running RMS: docs/design.md)"""
+    curriculum_lr: Optional[float] = None
+    """the curriculum ("critic") learning rate lr (default: paper 2e-4; normalized 0.01, a fraction of the range)"""
+    curriculum_lr_ratio: Optional[tuple[float, ...]] = None
+    """per-parameter multipliers of the curriculum lr, lr_j = curriculum_lr * ratio_j (default: paper kappa:p =
+    1:8; normalized 1:1)"""
     n_critic_samples: int = 200
     """n: rollout observations x_i (and samples psi_i) in the critic objective"""
     beta: float = 0.0
@@ -121,6 +125,22 @@ class Args:
     """the batch size (computed in runtime)"""
     num_iterations: int = 0
     """the number of iterations (computed in runtime)"""
+
+    def __post_init__(self):  # the defaults that depend on --bound-rule: a field left at None takes its rule's value
+        if self.bound_rule not in RULE_DEFAULTS:  # tyro rejects it on the command line; this is for Args built in Python
+            raise envs.UsageError(f"--bound-rule must be one of {sorted(RULE_DEFAULTS)}, got {self.bound_rule!r}")
+        for k, v in RULE_DEFAULTS[self.bound_rule].items():
+            if getattr(self, k) is None:
+                setattr(self, k, v)
+
+
+# the curriculum lr under each bound rule: the paper's in raw units (table 3), ours in fractions of each range
+RULE_DEFAULTS = {
+    "paper": {"curriculum_lr": 2e-4, "curriculum_lr_ratio": (1.0, 8.0)},
+    "normalized": {"curriculum_lr": 0.01, "curriculum_lr_ratio": (1.0, 1.0)},
+}
+RMS_DECAY = 0.99  # normalized rule: the running mean of g_u^2 forgets over ~100 updates (100k steps)
+MAX_STEP = 0.1  # normalized rule: no update moves a bound by more than a tenth of its range
 
 
 # === shared block 1: identical in every training script (tests/test_consistency.py) ===
@@ -239,6 +259,20 @@ def bound_step(psi_t, g, lr, alpha_t, psi_min, psi_max, bidirectional):
     return np.clip(new, psi_min, psi_max)
 
 
+def normalized_bound_step(psi_t, g_u, v_hat, lr, alpha_t, psi_min, psi_max, bidirectional):
+    """The paper's step taken in u = (psi - psi_min) / (psi_max - psi_min) with g_u = dL/du_t in units of its running
+    RMS: u[j] <- u[j] - (lr_j / alpha_t) * eta_j * g_u[j] / sqrt(v_hat[j]) where g_u[j] < 0 (every j if bidirectional).
+
+    Neither the units of psi nor the scale of V change the step (docs/design.md); it is capped at MAX_STEP of the range.
+    """
+    width = psi_max - psi_min
+    eta = (psi_t - psi_min) / width  # the paper's eta, already in u
+    scaled = np.divide(g_u, np.sqrt(v_hat), out=np.zeros_like(g_u), where=v_hat > 0)
+    moved = psi_t - width * np.clip((lr / alpha_t) * eta * scaled, -MAX_STEP, MAX_STEP)
+    new = np.where((g_u < 0) | bidirectional, moved, psi_t)
+    return np.clip(new, psi_min, psi_max)
+
+
 class Curriculum:
     """Reparam's moving upper bound psi_t: training episodes draw psi ~ U[psi_min, psi_t]."""
 
@@ -252,6 +286,7 @@ class Curriculum:
         self.n = args.n_critic_samples
         self.rng = np.random.default_rng(args.seed)
         self.g = np.zeros_like(self.psi_t)
+        self.rule, self.v, self.updates = args.bound_rule, np.zeros_like(self.psi_t), 0  # v: running mean of g_u^2
 
     def sample(self, k):
         return self.psi_min + self.rng.random((k, len(self.psi_t))) * (self.psi_t - self.psi_min)
@@ -263,16 +298,37 @@ class Curriculum:
         idx = torch.as_tensor(self.rng.choice(len(b_x), size=self.n, replace=False))
         z = torch.as_tensor(self.rng.random((self.n, len(self.psi_t))), dtype=torch.float32, device=b_x.device)
         as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=b_x.device)  # noqa: E731
-        L, g = reparam_gradient(
-            agent.get_value, b_x[idx], z, as_t(self.psi_t), as_t(self.psi_prev), as_t(self.psi_min), self.beta
-        )
-        self.g = g.cpu().numpy().astype(np.float64)
-        if not np.all(np.isfinite(self.g)):
-            raise FloatingPointError(f"non-finite curriculum gradient {self.g}")
         alpha_t = 1.0 + self.anneal * iteration / num_iterations
-        new = bound_step(self.psi_t, self.g, self.lr, alpha_t, self.psi_min, self.psi_max, self.bidirectional)
+        if self.rule == "paper":
+            L, g = reparam_gradient(
+                agent.get_value, b_x[idx], z, as_t(self.psi_t), as_t(self.psi_prev), as_t(self.psi_min), self.beta
+            )
+            self.g = self.finite(g)
+            new = bound_step(self.psi_t, self.g, self.lr, alpha_t, self.psi_min, self.psi_max, self.bidirectional)
+        else:  # the same objective as a function of u_t: psi_i = psi_min + width * (z_i * u_t), delta in u
+            width = self.psi_max - self.psi_min
+            value_u = lambda x, u: agent.get_value(x, as_t(self.psi_min) + as_t(width) * u)  # noqa: E731
+            u_t, u_prev = (self.psi_t - self.psi_min) / width, (self.psi_prev - self.psi_min) / width
+            L, g = reparam_gradient(value_u, b_x[idx], z, as_t(u_t), as_t(u_prev), as_t(np.zeros_like(u_t)), self.beta)
+            self.g = self.finite(g)  # g_u = width * dL/dpsi_t where beta = 0
+            new = normalized_bound_step(
+                self.psi_t, self.g, self.v_hat(), self.lr, alpha_t, self.psi_min, self.psi_max, self.bidirectional
+            )
         self.psi_prev, self.psi_t = self.psi_t, new
         return {"objective": float(L), "alpha_t": alpha_t}
+
+    @staticmethod
+    def finite(g):
+        g = g.cpu().numpy().astype(np.float64)
+        if not np.all(np.isfinite(g)):
+            raise FloatingPointError(f"non-finite curriculum gradient {g}")
+        return g
+
+    def v_hat(self):
+        """The bias-corrected running mean of g_u^2 (as Adam's second moment), this update's g included."""
+        self.updates += 1
+        self.v = RMS_DECAY * self.v + (1 - RMS_DECAY) * self.g**2
+        return self.v / (1 - RMS_DECAY**self.updates)
 
     def describe(self):
         """The console progress line's view of the curriculum."""
@@ -289,11 +345,15 @@ class Curriculum:
             "psi_prev": self.psi_prev.tolist(),
             "g": self.g.tolist(),
             "rng": self.rng.bit_generator.state,
+            "v": self.v.tolist(),
+            "updates": self.updates,
         }
 
     def load_state_dict(self, state):
         self.psi_t, self.psi_prev, self.g = (np.array(state[k], dtype=np.float64) for k in ("psi_t", "psi_prev", "g"))
         self.rng.bit_generator.state = state["rng"]
+        self.v = np.array(state.get("v", np.zeros_like(self.psi_t)), dtype=np.float64)  # older last.pt: paper rule
+        self.updates = state.get("updates", 0)
 
 
 # === shared block 2: identical in every training script (tests/test_consistency.py) ===

@@ -292,11 +292,8 @@ class Curriculum:
             u_t, u_prev = (self.psi_t - self.psi_min) / width, (self.psi_prev - self.psi_min) / width
             L, g = reparam_gradient(value_u, b_x[idx], z, as_t(u_t), as_t(u_prev), as_t(np.zeros_like(u_t)), self.beta)
             self.g = self.finite(g)  # g_u = width * dL/dpsi_t where beta = 0
-            self.updates += 1
-            self.v = RMS_DECAY * self.v + (1 - RMS_DECAY) * self.g**2
-            v_hat = self.v / (1 - RMS_DECAY**self.updates)  # bias-corrected, as Adam's second moment
             new = normalized_bound_step(
-                self.psi_t, self.g, v_hat, self.lr, alpha_t, self.psi_min, self.psi_max, self.bidirectional
+                self.psi_t, self.g, self.v_hat(), self.lr, alpha_t, self.psi_min, self.psi_max, self.bidirectional
             )
         self.psi_prev, self.psi_t = self.psi_t, new
         return {"objective": float(L), "alpha_t": alpha_t}
@@ -307,6 +304,12 @@ class Curriculum:
         if not np.all(np.isfinite(g)):
             raise FloatingPointError(f"non-finite curriculum gradient {g}")
         return g
+
+    def v_hat(self):
+        """The bias-corrected running mean of g_u^2 (as Adam's second moment), this update's g included."""
+        self.updates += 1
+        self.v = RMS_DECAY * self.v + (1 - RMS_DECAY) * self.g**2
+        return self.v / (1 - RMS_DECAY**self.updates)
 
     def describe(self):
         """The console progress line's view of the curriculum."""

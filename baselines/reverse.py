@@ -108,11 +108,14 @@ class Args:
     """if toggled, the Nature CNN runs in bfloat16 (autocast; weights and optimizer state stay fp32; docs/performance.md)"""
 
     # Curriculum arguments (paper "Curriculum Critic" and baseline "Reparam-R Curriculum", tables 3-4)
-    curriculum_lr: float = 2e-4
-    """the curriculum ("critic") learning rate lr"""
+    bound_rule: Literal["paper", "normalized"] = "paper"
+    """the bound step: paper (in raw units, as the paper writes it) or normalized (in each parameter's [0, 1]
+    coordinates, scaled by the gradient's running RMS: docs/design.md)"""
+    curriculum_lr: Optional[float] = None
+    """the curriculum ("critic") learning rate lr (default: paper 2e-4; normalized 0.01, a fraction of the range)"""
     curriculum_lr_ratio: Optional[tuple[float, ...]] = None
-    """per-parameter multipliers of the curriculum lr, lr_j = curriculum_lr * ratio_j (default: carracing kappa:p = 1:8,
-    walker f:rho:s = 2:4:1)"""
+    """per-parameter multipliers of the curriculum lr, lr_j = curriculum_lr * ratio_j (default: paper carracing
+    kappa:p = 1:8, walker f:rho:s = 2:4:1; normalized 1 each)"""
     n_critic_samples: int = 200
     """n: rollout observations x_i (and samples psi_i) in the critic objective"""
     beta: Optional[float] = None
@@ -144,9 +147,19 @@ class Args:
     def __post_init__(self):  # the defaults that depend on --env: every field left at None takes its env's value
         if self.env not in ENV_DEFAULTS:  # tyro rejects it on the command line; this is for Args built in Python
             raise envs.UsageError(f"--env must be one of {sorted(ENV_DEFAULTS)}, got {self.env!r}")
-        for k, v in ENV_DEFAULTS[self.env].items():
+        if self.bound_rule not in RULE_DEFAULTS:
+            raise envs.UsageError(f"--bound-rule must be one of {sorted(RULE_DEFAULTS)}, got {self.bound_rule!r}")
+        if self.bound_rule == "normalized" and self.curriculum_lr_ratio is None:
+            self.curriculum_lr_ratio = (1.0,) * envs.param_space(self.env).dim
+        for k, v in {**ENV_DEFAULTS[self.env], **RULE_DEFAULTS[self.bound_rule]}.items():
             if getattr(self, k) is None:
                 setattr(self, k, v)
+
+
+# the curriculum lr under each bound rule: the paper's in raw units (tables 3-4), ours in fractions of each range
+RULE_DEFAULTS = {"paper": {"curriculum_lr": 2e-4}, "normalized": {"curriculum_lr": 0.01}}
+RMS_DECAY = 0.99  # normalized rule: the running mean of g_u^2 forgets over ~100 updates (100k steps)
+MAX_STEP = 0.1  # normalized rule: no update moves a bound by more than a tenth of its range
 
 
 # === shared block 1: identical in every training script (tests/test_consistency.py) ===
@@ -306,6 +319,16 @@ def lower_bound_step(psi_t, g, lr, alpha_t, psi_min, psi_max):
     return np.clip(np.where(g < 0, moved, psi_t), psi_min, psi_max)
 
 
+def normalized_lower_bound_step(psi_t, g_u, v_hat, lr, alpha_t, psi_min, psi_max):
+    """The mirror of Reparam's normalized rule: in u = (psi - psi_min) / (psi_max - psi_min), u[j] <- u[j] -
+    (lr_j / alpha_t) * eta_j * |g_u[j]| / sqrt(v_hat[j]) where g_u[j] < 0, capped at MAX_STEP of the range."""
+    width = psi_max - psi_min
+    eta = (psi_max - psi_t) / width  # the mirror of Reparam's eta: slow near psi_max
+    scaled = np.divide(np.abs(g_u), np.sqrt(v_hat), out=np.zeros_like(g_u), where=v_hat > 0)
+    moved = psi_t - width * np.clip((lr / alpha_t) * eta * scaled, 0.0, MAX_STEP)
+    return np.clip(np.where(g_u < 0, moved, psi_t), psi_min, psi_max)
+
+
 class Curriculum:
     """Reparam-R: a moving lower bound psi_t that starts near psi_max; training episodes draw psi ~ U[psi_t, psi_max]."""
 
@@ -318,6 +341,7 @@ class Curriculum:
         self.beta, self.anneal, self.n = args.beta, args.curriculum_anneal, args.n_critic_samples
         self.rng = np.random.default_rng(args.seed)
         self.g = np.zeros_like(self.psi_t)
+        self.rule, self.v, self.updates = args.bound_rule, np.zeros_like(self.psi_t), 0  # v: running mean of g_u^2
 
     def sample(self, k):
         return self.psi_t + self.rng.random((k, len(self.psi_t))) * (self.psi_max - self.psi_t)
@@ -329,16 +353,36 @@ class Curriculum:
         idx = torch.as_tensor(self.rng.choice(len(b_x), size=self.n, replace=False))
         z = torch.as_tensor(self.rng.random((self.n, len(self.psi_t))), dtype=torch.float32, device=b_x.device)
         as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=b_x.device)  # noqa: E731
-        L, g = reverse_gradient(
-            agent.get_value, b_x[idx], z, as_t(self.psi_t), as_t(self.psi_prev), as_t(self.psi_max), self.beta
-        )
-        self.g = g.cpu().numpy().astype(np.float64)
-        if not np.all(np.isfinite(self.g)):
-            raise FloatingPointError(f"non-finite curriculum gradient {self.g}")
         alpha_t = 1.0 + self.anneal * iteration / num_iterations
-        new = lower_bound_step(self.psi_t, self.g, self.lr, alpha_t, self.psi_min, self.psi_max)
+        if self.rule == "paper":
+            L, g = reverse_gradient(
+                agent.get_value, b_x[idx], z, as_t(self.psi_t), as_t(self.psi_prev), as_t(self.psi_max), self.beta
+            )
+            self.g = self.finite(g)
+            new = lower_bound_step(self.psi_t, self.g, self.lr, alpha_t, self.psi_min, self.psi_max)
+        else:  # the same objective as a function of u_t: psi_i = psi_min + width * (u_t + z_i * (1 - u_t))
+            width = self.psi_max - self.psi_min
+            value_u = lambda x, u: agent.get_value(x, as_t(self.psi_min) + as_t(width) * u)  # noqa: E731
+            u_t, u_prev = (self.psi_t - self.psi_min) / width, (self.psi_prev - self.psi_min) / width
+            L, g = reverse_gradient(value_u, b_x[idx], z, as_t(u_t), as_t(u_prev), as_t(np.ones_like(u_t)), self.beta)
+            self.g = self.finite(g)
+            v_hat = self.v_hat()
+            new = normalized_lower_bound_step(self.psi_t, self.g, v_hat, self.lr, alpha_t, self.psi_min, self.psi_max)
         self.psi_prev, self.psi_t = self.psi_t, new
         return {"objective": float(L), "alpha_t": alpha_t}
+
+    @staticmethod
+    def finite(g):
+        g = g.cpu().numpy().astype(np.float64)
+        if not np.all(np.isfinite(g)):
+            raise FloatingPointError(f"non-finite curriculum gradient {g}")
+        return g
+
+    def v_hat(self):
+        """The bias-corrected running mean of g_u^2 (as Adam's second moment), this update's g included."""
+        self.updates += 1
+        self.v = RMS_DECAY * self.v + (1 - RMS_DECAY) * self.g**2
+        return self.v / (1 - RMS_DECAY**self.updates)
 
     def describe(self):
         """The console progress line's view of the curriculum."""
@@ -355,11 +399,15 @@ class Curriculum:
             "psi_prev": self.psi_prev.tolist(),
             "g": self.g.tolist(),
             "rng": self.rng.bit_generator.state,
+            "v": self.v.tolist(),
+            "updates": self.updates,
         }
 
     def load_state_dict(self, state):
         self.psi_t, self.psi_prev, self.g = (np.array(state[k], dtype=np.float64) for k in ("psi_t", "psi_prev", "g"))
         self.rng.bit_generator.state = state["rng"]
+        self.v = np.array(state.get("v", np.zeros_like(self.psi_t)), dtype=np.float64)  # older last.pt: paper rule
+        self.updates = state.get("updates", 0)
 
 
 # === shared block 2: identical in every training script (tests/test_consistency.py) ===

@@ -86,6 +86,11 @@ def test_args_take_the_envs_defaults(bl, name, env):
     if name == "frontier":
         assert args.delta == {"carracing": (0.001, 0.0001), "walker": (0.001, 0.0001, 0.0001)}[env]
     envs.check_args(args, m.curriculum_checks)  # the defaults are valid
+    if name in ("frontier", "reverse"):
+        assert args.bound_rule == "paper" and args.curriculum_lr == 2e-4
+        norm = m.Args(env=env, bound_rule="normalized")
+        assert norm.curriculum_lr == 0.01 and norm.curriculum_lr_ratio == (1.0,) * envs.param_space(env).dim
+        envs.check_args(norm, m.curriculum_checks)
     assert m.Args(env=env, learning_rate=1e-3, async_envs=False).learning_rate == 1e-3
     assert m.Args(env=env, async_envs=False).async_envs is False
     assert m.method_name(args) == METHODS[name]
@@ -243,14 +248,63 @@ def test_reverse_bound_only_moves_down(bl):
     assert new[1] == psi_t[1] and new[2] == sp.low[2]  # clipped at psi_min
 
 
+# -- the normalized bound rule (as Reparam's: tests/test_reparam_walker.py) -----------------------------------
+class ToyCritic:
+    """V(x, psi) = scale * sum_j w_j sin(3 u_j + x_j), u = (psi - low) / width: its gradient's sign varies with x, u."""
+
+    def __init__(self, low, width, scale=1.0):
+        self.low, self.width, self.scale = torch.tensor(low), torch.tensor(width), scale
+        self.w = torch.tensor([-2.0, 0.7, -0.05])
+
+    def get_value(self, x, psi):
+        u = (psi - self.low) / self.width
+        return self.scale * (self.w * torch.sin(3 * u + x[:, :3])).sum(1, keepdim=True)
+
+
+def u_trajectory(m, rule, width_factor=1.0, value_scale=1.0, updates=60, **kw):
+    """The walker bound in [0, 1] coordinates after each update on ToyCritic, f's range widened `width_factor` times
+    (its bound and, for Frontier, its window with it)."""
+    cur = m.Curriculum(m.Args(env="walker", seed=0, bound_rule=rule, **kw))
+    width = cur.psi_max - cur.psi_min
+    u0 = (cur.psi_t - cur.psi_min) / width
+    scale = np.array([width_factor, 1.0, 1.0])
+    width = width * scale
+    cur.psi_max = cur.psi_min + width
+    cur.psi_t = cur.psi_prev = cur.psi_min + u0 * width
+    if hasattr(cur, "delta"):
+        cur.delta = cur.delta * scale
+    critic = ToyCritic(cur.psi_min.astype(np.float32), width.astype(np.float32), value_scale)
+    x = torch.randn(1000, 24, generator=torch.Generator().manual_seed(0))
+    out = []
+    for it in range(1, updates + 1):
+        cur.update(critic, x, None, it, updates)
+        out.append((cur.psi_t - cur.psi_min) / width)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("name", ["frontier", "reverse"])
+def test_normalized_rule_does_not_depend_on_units_or_the_scale_of_v(bl, name):
+    m, v = bl[name], 1.0 if name == "frontier" else -1.0  # -1: a toy whose value falls where Reverse's bound is
+    base = u_trajectory(m, "normalized", value_scale=v)
+    assert abs(base[-1, 0] - base[0, 0]) > 0.005  # f moved (else the test would be empty)
+    np.testing.assert_allclose(u_trajectory(m, "normalized", 100.0, v), base, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(u_trajectory(m, "normalized", value_scale=1000.0 * v), base, rtol=0, atol=1e-6)
+    paper, paper_wide = u_trajectory(m, "paper", value_scale=v), u_trajectory(m, "paper", 100.0, v)
+    assert abs(paper[-1, 0] - paper[0, 0]) > 100 * abs(paper_wide[-1, 0] - paper_wide[0, 0])
+    capped = u_trajectory(m, "normalized", value_scale=1e6 * v, curriculum_lr=50.0)
+    steps = np.abs(np.diff(capped, axis=0))
+    assert m.MAX_STEP + 1e-12 >= steps.max() > 0.05 and np.all(capped >= 0) and np.all(capped <= 1)
+
+
 # -- gradient curricula on the real agents, and every curriculum's state round trip ---------------------------
+@pytest.mark.parametrize("rule", ["paper", "normalized"])
 @pytest.mark.parametrize("env", ENVS)
 @pytest.mark.parametrize("name", ["frontier", "reverse"])
-def test_curriculum_update_only_moves_psi_t(bl, agents, name, env):
+def test_curriculum_update_only_moves_psi_t(bl, agents, name, env, rule):
     m, sp = bl[name], envs.param_space(env)
     agent, b_x = agents[env], batch(env, 400)
     before = [p.detach().clone() for p in agent.parameters()]
-    cur = make(m, env)
+    cur = make(m, env, bound_rule=rule)
     init = cur.psi_t.copy()
     log = cur.update(agent, b_x, None, iteration=1, num_iterations=1000)
     assert all(torch.equal(p, q) for p, q in zip(before, agent.parameters()))
@@ -269,7 +323,7 @@ def test_curriculum_update_only_moves_psi_t(bl, agents, name, env):
 def test_curriculum_state_round_trip(bl, agents, name, env, tmp_path):
     m = bl[name]
     agent, b_x = agents[env], batch(env, 50)
-    kw = {"n_critic_samples": 20} if name in ("frontier", "reverse") else {}  # a cheap CNN pass
+    kw = {"n_critic_samples": 20, "bound_rule": "normalized"} if name in ("frontier", "reverse") else {}  # cheap CNN
     cur = make(m, env, seed=3, **kw)
     cur.update(agent, b_x, None, 1, 10)
     cur.sample(7)
@@ -389,7 +443,7 @@ def test_smoke(bl, tmp_path, name, env):
 def test_killed_frontier_run_resumes_to_the_same_result(tmp_path):
     """The baselines' own part of resume: the saved Args (with --env and the filled defaults) and the teacher's state."""
     script = ROOT / "baselines" / "frontier.py"
-    args = ["--env", "walker", *SMOKE, "--total-timesteps", "3000", "--checkpoint-freq", "1"]
+    args = ["--env", "walker", *SMOKE, "--total-timesteps", "3000", "--checkpoint-freq", "1", "--bound-rule", "normalized"]
     run_script(script, args, tmp_path, "whole")
     last = kill_after_first_checkpoint(script, args, tmp_path, "killed")
     resume = ["--env", "walker", "--resume", str(last), "--total-timesteps", "3000"]  # tyro requires --env here too

@@ -153,6 +153,15 @@ def test_scripts_import_only_envs_from_the_project(script):
     assert imported & PROJECT_PACKAGES <= {"envs"}, f"{script.name} imports {imported & PROJECT_PACKAGES}"
 
 
+def test_the_reparam_curriculum_is_the_same_on_both_envs():
+    """The Reparam section (sample, gradient, bound rules, Curriculum) of the two Reparam scripts is one text."""
+    section = re.compile(r"^# === the curriculum: Reparam .*?(?=^# === shared block 2)", re.S | re.M)
+    walker, carracing = (section.search(path.read_text()) for path in REPARAM.values())
+    assert walker and carracing, "each Reparam script needs its '# === the curriculum: Reparam' section"
+    if walker.group(0) != carracing.group(0):
+        pytest.fail("the Reparam sections differ:\n" + diff(walker.group(0), carracing.group(0), "walker", "carracing"))
+
+
 # -- outside the marked blocks: the agents -------------------------------------------------------------------
 @pytest.mark.parametrize("cls", AGENTS)
 @pytest.mark.parametrize("script", BASELINES, ids=lambda p: p.name)

@@ -52,6 +52,8 @@ def test_value_gradient_in_psi_is_finite_and_nonzero(rc):
 def test_curriculum_defaults_are_the_papers(rc):
     args = rc.Args()
     assert args.learning_rate == 5e-4 and args.curriculum_lr == 2e-4 and args.curriculum_lr_ratio == (1.0, 8.0)
+    norm = rc.Args(bound_rule="normalized")
+    assert norm.curriculum_lr == 0.01 and norm.curriculum_lr_ratio == (1.0, 1.0)
     assert args.n_critic_samples == 200 and args.num_envs * args.num_steps == 1000
     assert args.async_envs is True and args.torch_threads == 2  # the smoke runs use 1 thread, sync envs but in Reparam-M
     cur = rc.Curriculum(args)
