@@ -94,6 +94,9 @@ class Args:
     """n: rollout observations x_i (and samples psi_i) in the critic objective"""
     beta: float = 0.0
     """beta: weight of the distribution-shift term ||psi_i - psi_i_prev||^2 (1.0 = Reparam-M)"""
+    beta_pull: bool = False
+    """if toggled, the beta term pulls psi_t back towards the previous bound; the paper's sign continues a move
+    (docs/design.md)"""
     bidirectional: bool = False
     """if toggled, the bound also moves down when the gradient is positive (Reparam-A)"""
     curriculum_anneal: float = 1.0
@@ -264,6 +267,8 @@ class Curriculum:
         self.psi_prev = self.psi_t.copy()  # the bound before the previous update: delta = 0 at the first update
         self.lr = args.curriculum_lr * np.array(args.curriculum_lr_ratio, dtype=np.float64)
         self.beta, self.bidirectional, self.anneal = args.beta, args.bidirectional, args.curriculum_anneal
+        if args.beta_pull:  # L = 1/n sum_i (V + beta delta): descending L then shrinks the move instead of growing it
+            self.beta = -args.beta
         self.n = args.n_critic_samples
         self.rng = np.random.default_rng(args.seed)
         self.g = np.zeros_like(self.psi_t)

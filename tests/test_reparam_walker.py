@@ -167,6 +167,25 @@ def test_normalized_step_with_a_steady_gradient(rp):
     )
 
 
+class FlatCritic:
+    def get_value(self, x, psi):
+        return torch.zeros(len(x), 1) + 0 * psi.sum(1, keepdim=True)
+
+
+@pytest.mark.parametrize("rule", ["paper", "normalized"])
+def test_beta_term_continues_a_move_and_beta_pull_stops_it(rp, rule):
+    """On a flat value, after a rise, the paper's beta term alone says "harder" again; --beta-pull says "easier"."""
+    moved = {}
+    for pull in (False, True):
+        cur = rp.Curriculum(rp.Args(seed=0, beta=1.0, beta_pull=pull, bound_rule=rule))
+        cur.psi_prev = cur.psi_t - np.array([0.05, 0.01, 0.0005])  # the last update raised every bound
+        before = cur.psi_t.copy()
+        cur.update(FlatCritic(), torch.zeros(1000, 24), None, 1, 10)
+        assert np.all(cur.g < 0) if not pull else np.all(cur.g > 0)
+        moved[pull] = cur.psi_t - before
+    assert np.all(moved[False] > 0) and np.all(moved[True] == 0)
+
+
 def test_rule_defaults(rp):
     paper, norm = rp.Args(), rp.Args(bound_rule="normalized")
     assert (paper.curriculum_lr, paper.curriculum_lr_ratio) == (2e-4, (2.0, 4.0, 1.0))
