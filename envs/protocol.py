@@ -645,6 +645,9 @@ def write_results(
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    from envs.replay import fsync_dir
+
+    fsync_dir(path.parent)  # the rename itself on disk
     return path
 
 

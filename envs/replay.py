@@ -87,12 +87,32 @@ class EpisodeReplay(gym.Wrapper):
 
 # -- checkpoints of a training run -------------------------------------------------------------------------------
 def save_atomic(obj, path) -> None:
-    """torch.save to a temp file in the same directory, then rename: a crash never leaves a half-written file."""
+    """torch.save to a temp file in the same directory, fsync it, rename it over ``path`` and fsync the directory:
+    neither a crash of the process nor one of the node leaves an empty or half-written file, and a failed write
+    leaves no temp file behind (the previous file stays as it was)."""
     import torch  # lazily: the environments themselves do not need torch
 
     tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    fsync_dir(os.path.dirname(os.path.abspath(path)))
+
+
+def fsync_dir(directory) -> None:
+    """Make a rename in ``directory`` durable (POSIX: the new name is on disk only once the directory is)."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def load_checkpoint(path) -> dict:

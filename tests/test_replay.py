@@ -93,3 +93,49 @@ def test_discounted_return_is_the_sum_of_discounted_rewards_and_survives_a_repla
     assert other_info["discounted_return"] == info["discounted_return"]
     with pytest.raises(ValueError, match="gamma"):
         envs.DiscountedReturn(env, gamma=0.0)
+
+
+# -- durable checkpoints ----------------------------------------------------------------------------------------
+def fsynced_paths(monkeypatch):
+    """Record the path of every descriptor os.fsync is called on."""
+    import os
+
+    seen, real = [], os.fsync
+
+    def spy(fd):
+        seen.append(os.readlink(f"/proc/self/fd/{fd}"))
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", spy)
+    return seen
+
+
+def test_save_atomic_fsyncs_the_file_and_its_directory(tmp_path, monkeypatch):
+    import torch
+
+    seen = fsynced_paths(monkeypatch)
+    path = tmp_path / "last.pt"
+    envs.save_atomic({"step": 7}, path)
+    assert torch.load(path)["step"] == 7
+    assert any(p.startswith(f"{path}.tmp") for p in seen), seen  # the data, before the rename
+    assert str(tmp_path) in seen  # the rename, after it
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
+
+
+def test_a_failed_save_leaves_the_old_file_and_no_temp_file(tmp_path):
+    import torch
+
+    path = tmp_path / "last.pt"
+    envs.save_atomic({"step": 1}, path)
+    with pytest.raises(Exception):
+        envs.save_atomic({"step": 2, "unpicklable": lambda: 0}, path)
+    assert torch.load(path)["step"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
+
+
+def test_results_json_rename_is_fsynced(tmp_path, monkeypatch):
+    from test_protocol import _write
+
+    seen = fsynced_paths(monkeypatch)
+    _write(tmp_path / "run" / "results.json")
+    assert str(tmp_path / "run") in seen
