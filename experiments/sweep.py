@@ -390,16 +390,23 @@ def run_task(name: str, runs_dir: Path, results_dir: Path | None, total: int, ex
         if results_dir is not None and not (results_dir / name / "results.json").exists():
             copy_atomic(run.run_dir / "results.json", results_dir / name / "results.json")
         return 0
-    sweep, near_limit = Sweep(results_dir), []
+    sweep, received = Sweep(results_dir), []
 
-    def on_signal(signum, frame):
-        print(f"# task {name}: {signal.Signals(signum).name}, stopping the script", flush=True)
-        near_limit.append(signum == signal.SIGUSR1)
-        sweep.forward(signal.SIGTERM)
+    def on_signal(signum, frame):  # only a note: the handler may interrupt code that holds sweep.lock or stdout's lock
+        received.append(signum)
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGUSR1, on_signal)
-    sweep.execute(run)
+    worker = threading.Thread(target=sweep.execute, args=(run,), daemon=True)  # the main thread watches `received`
+    worker.start()
+    forwarded = 0
+    while worker.is_alive():
+        worker.join(timeout=0.1)
+        for signum in received[forwarded:]:
+            forwarded += 1
+            print(f"# task {name}: {signal.Signals(signum).name}, stopping the script", flush=True)
+            sweep.forward(signal.SIGTERM)
+    near_limit = [s == signal.SIGUSR1 for s in received]
     print(f"# task {name}: {run.status} {format_wall(run.wall_s)} {run.note}".rstrip(), flush=True)
     if run.tail:
         print("\n".join(run.tail), flush=True)

@@ -178,3 +178,28 @@ def test_grid_on_real_slurm_and_a_requeued_task_resumes_exactly(slurm, tmp_path,
     assert sweep.main([*grid, *flags]) == 0
     out = capsys.readouterr().out
     assert "(0 to run, 2 done)" in out and "submitted" not in out
+
+
+def test_a_task_signalled_while_its_sweep_holds_the_lock_does_not_deadlock(tmp_path):
+    """SIGTERM arriving while the task's own code holds the Sweep's lock (it does around every Popen): the handler
+    must not take that lock itself. The stand-in execute signals its own process while holding the lock."""
+    code = f"""
+import os, signal, sys, time
+sys.path.insert(0, {str(ROOT / "experiments")!r})
+import sweep
+
+def execute(self, run):
+    with self.lock:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.5)
+    while not self.stopping.is_set():
+        time.sleep(0.05)
+    run.status = "interrupted"
+    return run
+
+sweep.Sweep.execute = execute
+sys.exit(sweep.run_task("walker__reparam__0", sweep.Path({str(tmp_path)!r}), None, 1000, []))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT, env=ENV)
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "# task walker__reparam__0: SIGTERM, stopping the script" in out.stdout
