@@ -10,8 +10,10 @@ Every run has its own deterministic directory ``<runs-dir>/<env>__<method>__<see
 ``train.log`` there. Running the same sweep again resumes the grid:
 
 * a run whose ``results.json`` exists is skipped;
-* a run with a ``last.pt`` and no ``results.json`` (killed) continues with ``--resume <dir>/last.pt
-  --total-timesteps N`` (the script then uses the arguments saved in its checkpoint);
+* a run with a ``last.pt`` and no ``results.json`` (killed) continues with ``--resume <dir>/last.pt``: the script
+  then uses the arguments saved in its checkpoint, its own total steps included, whatever this sweep's
+  ``--total-timesteps`` (a run that changed T mid-way would change alpha_t, Manual's schedule and the lr
+  annealing at the resume step; to extend a run, resume it by hand with ``--total-timesteps``);
 * any other run starts from scratch.
 
 ``--status`` prints the state of every run of the grid (done, running, resumable, failed, not started) from the
@@ -186,10 +188,10 @@ def plan(
                 if finished_results(run_dir, results_dir) is not None:
                     action, cmd = "skip", []
                 elif (run_dir / "last.pt").exists():
-                    # The script continues with the arguments saved in the checkpoint; only the step count is taken.
+                    # The script continues with the arguments saved in the checkpoint, its total steps included.
                     # A baseline serves both envs, so its required --env is given again (the checkpoint's must match).
                     env_flag = ["--env", env] if "--env" in flags else []
-                    cmd = [*base, *env_flag, "--resume", str(run_dir / "last.pt"), "--total-timesteps", str(total)]
+                    cmd = [*base, *env_flag, "--resume", str(run_dir / "last.pt")]
                     action = "resume"
                 else:
                     action = "start"

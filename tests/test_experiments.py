@@ -420,16 +420,19 @@ def test_sweep_runs_skips_and_resumes(tmp_path, capsys, sweep_env):
     # a baseline (which serves both envs) with its --env given again
     for name in ("walker__reparam-m__2", "walker__vanilla__1"):
         (tmp_path / name / "results.json").unlink()
-    assert sweep.main([*base, "--dry-run", *TINY]) == 0
+    # a resumed run keeps its own total steps even where this sweep's --total-timesteps differs
+    longer = ["--total-timesteps", "3000", *TINY[2:]]
+    assert sweep.main([*base, "--dry-run", *longer]) == 0
     dry = capsys.readouterr().out
-    assert "2 done" in dry and f"--resume {tmp_path / 'walker__reparam-m__2' / 'last.pt'} --total-timesteps 1000" in dry
-    assert f"vanilla.py --env walker --resume {tmp_path / 'walker__vanilla__1' / 'last.pt'}" in dry
-    assert sweep.main([*base, *TINY]) == 0
+    assert "2 done" in dry and f"--resume {tmp_path / 'walker__reparam-m__2' / 'last.pt'}\n" in dry
+    assert f"vanilla.py --env walker --resume {tmp_path / 'walker__vanilla__1' / 'last.pt'}\n" in dry
+    assert sweep.main([*base, *longer]) == 0
     out = capsys.readouterr().out
     assert "total: 2 resumed, 2 skipped" in out
     for name in ("walker__reparam-m__2", "walker__vanilla__1"):
         assert f"{name}: resumed" in out and "resumed" in (tmp_path / name / "train.log").read_text()
-        assert (tmp_path / name / "results.json").exists()
+        results = envs.read_results(tmp_path / name / "results.json")
+        assert results["args"]["total_timesteps"] == 1000 and results["curriculum_curve"][-1][0] == 1000
 
 
 def test_sweep_with_committed_results_redoes_nothing_on_a_fresh_machine(tmp_path, capsys, sweep_env):

@@ -123,11 +123,13 @@ def test_save_atomic_fsyncs_the_file_and_its_directory(tmp_path, monkeypatch):
 
 
 def test_a_failed_save_leaves_the_old_file_and_no_temp_file(tmp_path):
+    import pickle
+
     import torch
 
     path = tmp_path / "last.pt"
     envs.save_atomic({"step": 1}, path)
-    with pytest.raises(Exception):
+    with pytest.raises(pickle.PicklingError):
         envs.save_atomic({"step": 2, "unpicklable": lambda: 0}, path)
     assert torch.load(path)["step"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
