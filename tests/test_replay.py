@@ -129,7 +129,7 @@ def test_a_failed_save_leaves_the_old_file_and_no_temp_file(tmp_path):
 
     path = tmp_path / "last.pt"
     envs.save_atomic({"step": 1}, path)
-    with pytest.raises(pickle.PicklingError):
+    with pytest.raises((pickle.PicklingError, AttributeError)):  # a lambda cannot be pickled
         envs.save_atomic({"step": 2, "unpicklable": lambda: 0}, path)
     assert torch.load(path)["step"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
