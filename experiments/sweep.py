@@ -458,15 +458,26 @@ def slurm_script(env: str, names: list[str], args, extra: list[str], runs_dir: P
     return "\n".join(lines) + "\n"
 
 
-def slurm_active(runs_dir: Path) -> dict[str, str]:
-    """Run name -> Slurm state (PENDING, RUNNING, ...) of the tasks this sweep submitted that Slurm still lists."""
+def slurm_active(runs_dir: Path, strict: bool = False) -> dict[str, str]:
+    """Run name -> Slurm state (PENDING, RUNNING, ...) of the tasks this sweep submitted that Slurm still lists.
+
+    Where squeue fails or times out the states are unknown: ``strict`` (a submission, which would otherwise submit
+    running runs again, two trainers in one run directory) raises a UsageError; else a warning and ``{}``."""
     try:
         jobs = json.loads((runs_dir / "slurm" / SLURM_JOBS).read_text())
+    except (OSError, ValueError):
+        return {}  # nothing submitted from this runs directory yet
+    try:
         out = subprocess.run(["squeue", "-h", "-r", "-o", "%F %K %T"], capture_output=True, text=True, timeout=30)
-    except (OSError, ValueError, subprocess.SubprocessError):
+        failure = f"exit code {out.returncode}: {out.stderr.strip()}" if out.returncode != 0 else None
+    except (OSError, subprocess.SubprocessError) as e:
+        failure = f"{type(e).__name__}: {e}"
+    if failure is not None:
+        message = f"squeue failed ({failure}), so which runs are queued or running is unknown"
+        if strict:
+            raise UsageError(f"{message}: nothing submitted (submit again when squeue answers)")
+        print(f"sweep: warning: {message}", file=sys.stderr)
         return {}
-    if out.returncode != 0:
-        print(f"sweep: warning: squeue failed ({out.stderr.strip()}): Slurm's states are unknown", file=sys.stderr)
     active = {}
     for line in out.stdout.splitlines():
         job, task, state = line.split()
@@ -479,7 +490,7 @@ def submit_slurm(runs: list[Run], args, extra: list[str], runs_dir: Path, result
     """One job array per env of the runs not finished and not already queued; prints the job ids."""
     if not args.dry_run and shutil.which("sbatch") is None:
         raise UsageError("--launcher slurm: no sbatch on PATH (is this a Slurm login node?)")
-    active = {} if args.dry_run else slurm_active(runs_dir)
+    active = {} if args.dry_run else slurm_active(runs_dir, strict=True)
     for name, state in active.items():
         print(f"# {name}: already in Slurm ({state}), not submitted again")
     for env in ENVS:

@@ -203,3 +203,23 @@ sys.exit(sweep.run_task("walker__reparam__0", sweep.Path({str(tmp_path)!r}), Non
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT, env=ENV)
     assert out.returncode == 1, out.stdout + out.stderr
     assert "# task walker__reparam__0: SIGTERM, stopping the script" in out.stdout
+
+
+def test_a_failing_squeue_stops_the_submission(tmp_path, capsys, monkeypatch):
+    """squeue's answer decides which runs are queued already; without it every unfinished run, running ones too,
+    would be submitted again. Stand-ins on PATH: an squeue that fails, an sbatch that records any call."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "squeue").write_text("#!/bin/sh\necho 'slurm_load_jobs error: Socket timed out' >&2\nexit 1\n")
+    (bin_dir / "sbatch").write_text(f'#!/bin/sh\necho "$@" >> {tmp_path / "sbatch.calls"}\necho 77\n')
+    for tool in ("squeue", "sbatch"):
+        (bin_dir / tool).chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    runs = tmp_path / "runs"
+    (runs / "slurm").mkdir(parents=True)
+    (runs / "slurm" / "jobs.json").write_text(json.dumps({"41": ["walker__reparam__0"]}))  # submitted before
+    argv = ["--launcher", "slurm", "--env", "walker", "--methods", "reparam", "--seeds", "0", "--runs-dir", str(runs)]
+    assert sweep.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "squeue failed (exit code 1: slurm_load_jobs error: Socket timed out)" in err
+    assert "nothing submitted" in err and not (tmp_path / "sbatch.calls").exists()
