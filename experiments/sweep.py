@@ -421,6 +421,22 @@ def run_task(name: str, runs_dir: Path, results_dir: Path | None, total: int, ex
     return 1
 
 
+def check_sbatch_values(args) -> None:
+    """Each value goes into an ``#SBATCH`` line: a newline would end the block there (and drop --requeue after it),
+    whitespace would split it; in the runs directory, which names --output, Slurm reads ``%`` as a pattern."""
+    values = [("--partition", args.partition), ("--account", args.account), ("--time", args.time), ("--mem", args.mem)]
+    values += [("--sbatch-arg", v) for v in args.sbatch_arg]
+    for flag, value in values:
+        if value is not None and (value == "" or any(c.isspace() or not c.isprintable() for c in value)):
+            raise UsageError(f"{flag} {value!r}: an #SBATCH value must be non-empty, without whitespace or control characters")
+    runs_dir = str(Path(args.runs_dir).resolve())
+    if any(c.isspace() or not c.isprintable() or c in "%'\"\\" for c in runs_dir):
+        raise UsageError(
+            f"--runs-dir {runs_dir!r}: with --launcher slurm it names the tasks' --output, which cannot hold whitespace, "
+            "quotes, backslashes or '%' (a Slurm filename pattern); choose another directory"
+        )
+
+
 def slurm_script(env: str, names: list[str], args, extra: list[str], runs_dir: Path, results_dir: Path | None) -> str:
     """The batch script of one env's job array: task i runs ``names[i]`` through ``sweep.py --task``."""
     res = SLURM_RESOURCES[env]
@@ -567,6 +583,8 @@ def parse_args(argv: list[str]):
             raise UsageError(f"--cpus must be > 0, got {args.cpus}")
         if args.task is not None:
             parse_run_name(args.task)
+        if args.launcher == "slurm":
+            check_sbatch_values(args)
         for flag in extra:
             if flag.split("=", 1)[0] in RESERVED_FLAGS or flag.split("=", 1)[0].replace("_", "-") in RESERVED_FLAGS:
                 raise UsageError(f"{flag} after `--`: the sweep sets it (use the sweep's own --seeds/--total-timesteps/...)")

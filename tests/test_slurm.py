@@ -51,11 +51,27 @@ def test_batch_scripts_carry_each_envs_resources_and_only_unfinished_runs(tmp_pa
     assert "#SBATCH --gres=gpu:1\n" in script and "#SBATCH --time=1:00:00\n" in script and "#SBATCH --mem=3G\n" in script
 
 
-def test_bad_slurm_input_is_one_clear_line(tmp_path, capsys, monkeypatch):
-    for bad, message in ((["--cpus", "0"], "--cpus must be > 0"), (["--task", "walker__foo__1"], "is not a run of the grid")):
-        with pytest.raises(SystemExit) as e:
-            sweep.main(["--launcher", "slurm", "--runs-dir", str(tmp_path), *bad])
-        assert e.value.code == 2 and message in capsys.readouterr().err, bad
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (["--cpus", "0"], "--cpus must be > 0"),
+        (["--task", "walker__foo__1"], "is not a run of the grid"),
+        (["--partition", "cpu\n#SBATCH --no-requeue"], "--partition 'cpu\\n#SBATCH --no-requeue': an #SBATCH value"),
+        (["--time", "4:00:00 "], "--time '4:00:00 ': an #SBATCH value must be non-empty, without whitespace"),
+        (["--sbatch-arg=--qos=long\n"], "--sbatch-arg '--qos=long\\n'"),
+        (["--account", ""], "--account '': an #SBATCH value must be non-empty"),
+        (["--runs-dir", "runs/my runs"], "cannot hold whitespace, quotes, backslashes or '%'"),
+        (["--runs-dir", "runs/100%"], "cannot hold whitespace, quotes, backslashes or '%'"),
+    ],
+)
+def test_bad_slurm_input_is_one_clear_line(tmp_path, capsys, bad, message):
+    with pytest.raises(SystemExit) as e:
+        sweep.main(["--launcher", "slurm", "--runs-dir", str(tmp_path), *bad, "--dry-run"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and message in err, err
+
+
+def test_no_sbatch_is_one_clear_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("PATH", str(tmp_path))  # no sbatch
     assert sweep.main(["--launcher", "slurm", "--env", "walker", "--runs-dir", str(tmp_path)]) == 2
     assert "no sbatch on PATH" in capsys.readouterr().err
