@@ -245,8 +245,10 @@ class Sweep:
                 if self.stopping.is_set():
                     run.status = "not started"
                     return run
-                try:
-                    proc = subprocess.Popen(run.cmd, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+                try:  # a session of its own: a terminal's Ctrl-C reaches the sweep alone, which passes one SIGINT on
+                    proc = subprocess.Popen(
+                        run.cmd, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+                    )
                 except OSError as e:
                     run.status, run.note = "failed", f"could not start: {e}"
                     return run
