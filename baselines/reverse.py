@@ -503,6 +503,8 @@ def main(args):
     start_time, start_step, last_print, train_time_before = time.time(), global_step, 0.0, progress["train_time"]
     stop_requested = envs.stop_on_signals()  # Ctrl-C or SIGTERM: finish the update, write last.pt, stop
     run_log = {"progress": progress, "run_dir": run_dir, "writer": writer, "args": args}  # for evaluation and the test
+    if ckpt is not None and ckpt.get("eval_pending"):  # the run stopped before this step's E_eval: run it now
+        envs.evaluate_during_training(agent, args.env, eval_pairs, step=global_step, **run_log, **eval_kwargs)
 
     for iteration in range(start_iteration, args.num_iterations + 1):
         # Annealing the rate if instructed to do so.
@@ -636,17 +638,24 @@ def main(args):
         writer.add_scalar("charts/SPS", sps, global_step)
         timer.log(writer, global_step)
 
-        # evaluation on E_eval (paper §5: every 10k steps; the best mean return's weights are best.pt), then last.pt
+        # evaluation on E_eval (paper §5: every 10k steps; the best mean return's weights are best.pt), then last.pt;
+        # a stop request skips or ends the evaluation (a resumed run does it first), so that a stop takes one update
         is_last = iteration == args.num_iterations
+        eval_pending = False
         if global_step // args.eval_freq > (global_step - args.batch_size) // args.eval_freq or is_last:
             timer.lap()
-            envs.evaluate_during_training(agent, args.env, eval_pairs, step=global_step, **run_log, **eval_kwargs)
+            stop = lambda: bool(stop_requested)  # noqa: E731
+            done = envs.evaluate_during_training(
+                agent, args.env, eval_pairs, step=global_step, stop=stop, **run_log, **eval_kwargs
+            )
+            eval_pending = not done
             timer.lap("eval")
         progress["train_time"] = train_time_before + time.time() - start_time
         if iteration % args.checkpoint_freq == 0 or is_last or stop_requested:
             loop = {"global_step": global_step, "iteration": iteration, "progress": progress, "queued": queued.tolist()}
+            loop["eval_pending"] = eval_pending
             envs.save_checkpoint(os.path.join(run_dir, "last.pt"), args=args, **models, **loop, episode_x0=episode_x0)
-        if stop_requested and not is_last:
+        if stop_requested:  # at the last update too: the final test is then the resumed run's
             print(f"stopped at step {global_step}; continue with --resume {os.path.join(run_dir, 'last.pt')}", file=sys.stderr)
             raise SystemExit(128 + stop_requested[0])
         if time.time() - last_print > 10 or is_last:

@@ -18,6 +18,7 @@ from envs.carracing import CarRacingObstacles
 from envs.discounted import DiscountedReturn
 from envs.params import ParamSpace, param_space
 from envs.protocol import (
+    EvaluationStopped,
     ResultsError,
     aggregate,
     eval_set,
@@ -65,7 +66,7 @@ if "BipedalWalkerTerrain-v0" not in gym.registry:
 __all__ = ["ENV_IDS", "OBS_KEYS", "BipedalWalkerTerrain", "CarRacingObstacles", "ParamSpace", "param_space"]
 __all__ += ["ResultsError", "aggregate", "eval_set", "evaluate", "git_commit", "iqm", "read_results", "test_set"]
 __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agent", "evaluate_during_training"]
-__all__ += ["record_gif", "final_test", "resume_args"]
+__all__ += ["record_gif", "final_test", "resume_args", "EvaluationStopped"]
 __all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint"]
 __all__ += ["PhaseTimer", "UsageError", "check_args", "default_signals", "open_run", "print_progress"]
 __all__ += ["leave_signals_to_parent", "machine", "stop_on_signals"]

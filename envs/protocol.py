@@ -247,6 +247,10 @@ class _SubEnvs:
                 env.close()
 
 
+class EvaluationStopped(Exception):
+    """An evaluation ended early by its ``stop`` callable: its episodes are discarded, to be run again whole."""
+
+
 def evaluate(
     act: Callable[[Any], Any],
     name: str,
@@ -260,6 +264,7 @@ def evaluate(
     desc: str = "eval",
     progress_interval_s: float = 5.0,
     context: str | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> list[dict]:
     """Run the deterministic policy ``act`` once on each ``(psi, seed)`` pair of env ``name``.
 
@@ -274,7 +279,8 @@ def evaluate(
     this process. The records do not depend on either. An env whose episode is over is not stepped again until
     it gets the next pair, and idles once none is left. ``max_steps`` overrides
     the env id's time limit (smoke tests only: results are then not comparable). ``progress`` prints
-    ``"{desc} 120/500 ..."`` lines to stderr at most every ``progress_interval_s`` seconds.
+    ``"{desc} 120/500 ..."`` lines to stderr at most every ``progress_interval_s`` seconds. Where ``stop()`` turns
+    true (a trainer asked to stop) the evaluation ends before its next step with :class:`EvaluationStopped`.
 
     Returns one record per pair, in the order of the pairs, with plain-Python values: ``return``, ``length``,
     ``terminated``, ``truncated``, ``params`` (psi as given), ``seed`` and every key of the episode's last info
@@ -327,6 +333,8 @@ def evaluate(
 
         start_episodes(list(range(n)))
         while done < len(todo):
+            if stop is not None and stop():
+                raise EvaluationStopped(f"{desc} stopped after {done} of {len(todo)} episodes")
             actions = np.asarray(act(batch))
             if actions.shape != (n, *low.shape):
                 raise ValueError(f"act returned actions of shape {actions.shape}, expected {(n, *low.shape)}")
@@ -428,10 +436,14 @@ def evaluate_during_training(agent, name: str, pairs, *, step: int, progress: di
     """One evaluation during training (paper §5): the deterministic policy on E_eval; its mean and std go to
     ``progress["eval_curve"]`` and TensorBoard, and a new best mean saves the weights as ``best.pt`` (model
     selection). With ``args.capture_video`` the first pair's episode is saved as a GIF. ``kwargs`` go to
-    :func:`evaluate` (``device`` to the policy)."""
+    :func:`evaluate` (``device`` to the policy; ``stop``, a trainer's stop request). Returns False where ``stop``
+    ended it early (nothing recorded: the resumed run evaluates this step first), else True."""
     from envs.replay import save_atomic
 
-    returns = np.array([r["return"] for r in evaluate_agent(agent, name, pairs, **kwargs)])
+    try:
+        returns = np.array([r["return"] for r in evaluate_agent(agent, name, pairs, **kwargs)])
+    except EvaluationStopped:
+        return False
     if args.capture_video:
         gif = os.path.join(run_dir, "videos", f"eval_{step}.gif")
         record_gif(agent, name, pairs[0], gif, device=kwargs.get("device", "cpu"), max_steps=kwargs.get("max_steps"))
@@ -443,6 +455,7 @@ def evaluate_during_training(agent, name: str, pairs, *, step: int, progress: di
         progress["best"] = (step, float(returns.mean()))
         weights = {"agent": agent.state_dict(), "global_step": step, "args": dataclasses.asdict(args)}
         save_atomic(weights, os.path.join(run_dir, "best.pt"))
+    return True
 
 
 def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, writer, step: int, extra: dict, **kwargs):

@@ -456,3 +456,43 @@ def test_git_commit(tmp_path):
     commit = envs.git_commit()
     assert commit == "unknown" or len(commit) == 40
     assert envs.git_commit(tmp_path) == "unknown"  # not a repository
+
+
+def test_a_stop_request_ends_an_evaluation_before_its_next_step(tmp_path):
+    """A trainer asked to stop (SIGTERM) must not wait for a whole E_eval: the evaluation ends, nothing is recorded."""
+    calls = []
+
+    def act(obs):
+        calls.append(1)
+        return np.zeros((len(obs["state"]), 4))
+
+    pairs = envs.eval_set("walker")[:4]
+    with pytest.raises(envs.EvaluationStopped, match="stopped after 0 of 4 episodes"):
+        envs.evaluate(act, "walker", pairs, num_envs=2, asynchronous=False, stop=lambda: len(calls) >= 5)
+    assert len(calls) == 5  # it stopped at the first check after the request
+
+    class Writer:
+        def add_scalar(self, *a):
+            raise AssertionError("nothing is recorded")
+
+    class StandStill:
+        def act(self, x, psi):
+            return x[:, :4] * 0
+
+    agent = StandStill()
+    progress = {"eval_curve": [], "best": None}
+    args = type("Args", (), {"capture_video": False})()
+    done = envs.evaluate_during_training(
+        agent,
+        "walker",
+        pairs,
+        step=1000,
+        progress=progress,
+        run_dir=str(tmp_path),
+        writer=Writer(),
+        args=args,
+        num_envs=2,
+        asynchronous=False,
+        stop=lambda: True,
+    )
+    assert done is False and progress == {"eval_curve": [], "best": None} and not (tmp_path / "best.pt").exists()

@@ -436,6 +436,10 @@ def test_sigterm_writes_last_pt_exits_143_and_resumes_exactly(tmp_path):
     assert "SIGTERM: finishing this update" in stderr and "Traceback" not in stderr
     last = tmp_path / "run" / "last.pt"
     assert last.exists() and not (tmp_path / "run" / "results.json").exists()
+    # the signal came during update 2, whose E_eval is due: skipped (a stop takes one update), left to the resume
+    saved = torch.load(last, weights_only=False)
+    assert saved["global_step"] == 2000 and saved["eval_pending"] is True
+    assert [s for s, _, _ in saved["progress"]["eval_curve"]] == [1000]
     run(["--resume", str(last)], tmp_path, "ignored")
     whole, resumed = (envs.read_results(tmp_path / name / "results.json") for name in ("whole", "run"))
     assert resumed["curriculum_curve"] == whole["curriculum_curve"] and resumed["eval_curve"] == whole["eval_curve"]
