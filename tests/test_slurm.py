@@ -239,3 +239,25 @@ def test_a_failing_squeue_stops_the_submission(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "squeue failed (exit code 1: slurm_load_jobs error: Socket timed out)" in err
     assert "nothing submitted" in err and not (tmp_path / "sbatch.calls").exists()
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="local_cluster.sh runs as root")
+@pytest.mark.parametrize("mode", [0o777, 0o755])
+def test_local_cluster_refuses_a_directory_others_could_control(tmp_path, mode):
+    """Another user who made the cluster's directory first would control slurm.conf (what root runs) and the pid
+    files (what `down` kills as root): `up` and `down` refuse it before touching anything."""
+    script = ROOT / "experiments" / "slurm" / "local_cluster.sh"
+    planted = tmp_path / "reparam-slurm"
+    planted.mkdir()
+    planted.chmod(mode)
+    (planted / "slurmd.pid").write_text("1\n")  # `down` would kill init
+    env = {**ENV, "REPARAM_SLURM_DIR": str(planted)}
+    for command in ("up", "down"):
+        out = subprocess.run([str(script), command], capture_output=True, text=True, env=env, timeout=60)
+        assert out.returncode == 1, out.stdout + out.stderr
+        assert f"{planted} is not a directory of root's with mode 700" in out.stderr, out.stderr
+    assert sorted(p.name for p in planted.iterdir()) == ["slurmd.pid"]  # nothing written, nothing removed
+    link = tmp_path / "link"
+    link.symlink_to(planted)
+    out = subprocess.run([str(script), "up"], capture_output=True, text=True, env={**ENV, "REPARAM_SLURM_DIR": str(link)})
+    assert out.returncode == 1 and "is a symlink" in out.stderr

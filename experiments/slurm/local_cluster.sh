@@ -9,7 +9,9 @@
 # proctrack/linuxproc (no cgroups needed) and select/cons_tres. Everything the cluster writes (config, state,
 # logs, pid files) lives in $REPARAM_SLURM_DIR (default /tmp/reparam-slurm); /etc/slurm is not touched, so a
 # real cluster's configuration on the host is left alone. `down` stops only the processes whose pid files
-# `up` wrote.
+# `up` wrote. The directory must be root's alone: `up` creates it with mode 700, and both commands refuse one
+# that is a symlink, not root's or open to others (whoever controls slurm.conf or the pid files controls what
+# root runs or kills).
 set -euo pipefail
 
 dir="${REPARAM_SLURM_DIR:-/tmp/reparam-slurm}"
@@ -19,6 +21,23 @@ export SLURM_CONF="$conf"
 die() {
   echo "local_cluster.sh: $*" >&2
   exit 1
+}
+
+own_dir() {
+  # $dir is root's alone, or it does not exist yet and is created so (mkdir fails if another user made it first)
+  if [ -L "$dir" ]; then
+    die "$dir is a symlink: refusing it (remove it, or set REPARAM_SLURM_DIR to a directory of root's)"
+  fi
+  if [ ! -e "$dir" ]; then
+    [ "${1:-}" = create ] || return 0
+    mkdir -m 700 "$dir" || die "cannot create $dir"
+  fi
+  local owner mode
+  owner="$(stat -c %u "$dir")"
+  mode="$(stat -c %a "$dir")"
+  if [ ! -d "$dir" ] || [ "$owner" != 0 ] || [ "$mode" != 700 ]; then
+    die "$dir is not a directory of root's with mode 700 (owner uid $owner, mode $mode): another user could control slurm.conf and the pid files; remove it, or set REPARAM_SLURM_DIR"
+  fi
 }
 
 install_if_missing() {
@@ -85,6 +104,7 @@ start_munge() {
 
 up() {
   [ "$(id -u)" -eq 0 ] || die "run as root: the daemons run as SlurmUser=root"
+  own_dir create
   install_if_missing
   if [ -f "$dir/slurmctld.pid" ] && kill -0 "$(cat "$dir/slurmctld.pid")" 2>/dev/null; then
     echo "already up ($conf)"
@@ -120,6 +140,7 @@ stop_pid_file() {
 }
 
 down() {
+  own_dir
   [ -f "$conf" ] && scancel --full --quiet --user="$(id -un)" 2>/dev/null || true
   stop_pid_file "$dir/slurmd.pid"
   stop_pid_file "$dir/slurmctld.pid"
