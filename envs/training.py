@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import atexit
 import dataclasses
+import fcntl
 import multiprocessing
 import os
 import signal
+import socket
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -177,12 +179,31 @@ def open_run(args, method: str, resumed: bool):
         args.run_name = f"{args.env}__{method}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.runs_dir, args.run_name)
     os.makedirs(run_dir, exist_ok=True)
+    lock_run_dir(run_dir)
     writer = SummaryWriter(run_dir)
     atexit.register(writer.close)
     if not resumed:
         table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
     return run_dir, writer
+
+
+_LOCKS: list[int] = []  # the run directories' lock files this process holds, until it exits
+
+
+def lock_run_dir(run_dir: str) -> None:
+    """One trainer per run directory: an exclusive flock on ``run_dir/.lock``, released when the process ends (a
+    kill included). A second trainer on the directory (a resubmitted job, a second resume) is a UsageError."""
+    fd = os.open(os.path.join(run_dir, ".lock"), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.read(fd, 200).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise UsageError(f"{run_dir} is in use by another trainer ({holder}): two processes would write one run") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
+    _LOCKS.append(fd)
 
 
 def print_progress(step: int, total: int, sps: int, progress: dict, curriculum: str, eta_s: float) -> None:

@@ -338,6 +338,22 @@ def test_bad_cli_input_is_one_clear_line(tmp_path, bad, needle):
     assert out.stderr.strip().count("\n") == 0 and needle in out.stderr
 
 
+def test_a_second_trainer_on_a_run_directory_is_refused(tmp_path):
+    """A resubmitted job or a second --resume beside a running trainer would write the same files."""
+    args = [*SMOKE, "--total-timesteps", "200000", "--eval-freq", "100000"]
+    cmd = [sys.executable, str(SCRIPT), *args, "--runs-dir", str(tmp_path), "--run-name", "run"]
+    first = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert first.stdout.readline().startswith("step ")  # training, with the directory locked
+        out = run(SMOKE, tmp_path, "run", check=False)
+        assert out.returncode == 2 and out.stderr.strip().count("\n") == 0, out.stderr
+        assert f"{tmp_path / 'run'} is in use by another trainer (pid {first.pid} on " in out.stderr
+    finally:
+        first.kill()
+        first.wait()
+    run(SMOKE, tmp_path, "run")  # a killed trainer holds no lock
+
+
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     bad = tmp_path / "last.pt"
     bad.write_bytes(b"not a checkpoint")
