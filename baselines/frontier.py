@@ -522,7 +522,7 @@ def main(args):
     next_done = torch.zeros(args.num_envs).to(device)
     # the phase totals live in progress, so last.pt keeps them and a resumed run goes on adding to them
     timer = envs.PhaseTimer(["env", "inference", "update", "curriculum", "eval"], progress.setdefault("timers_s", {}))
-    progress.setdefault("machines", []).append(envs.machine(global_step, device))  # a resumed run adds its own
+    envs.note_machine(progress, global_step, device)  # each process's CPU in results.json; another kind warns
     start_time, start_step, last_print, train_time_before = time.time(), global_step, 0.0, progress["train_time"]
     stop_requested = envs.stop_on_signals()  # Ctrl-C or SIGTERM: finish the update, write last.pt, stop
     run_log = {"progress": progress, "run_dir": run_dir, "writer": writer, "args": args}  # for evaluation and the test

@@ -49,6 +49,7 @@ from envs.training import (
     default_signals,
     leave_signals_to_parent,
     machine,
+    note_machine,
     open_run,
     print_progress,
     stop_on_signals,
@@ -69,4 +70,4 @@ __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agen
 __all__ += ["record_gif", "final_test", "resume_args", "EvaluationStopped"]
 __all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint"]
 __all__ += ["PhaseTimer", "UsageError", "check_args", "default_signals", "open_run", "print_progress"]
-__all__ += ["leave_signals_to_parent", "machine", "stop_on_signals"]
+__all__ += ["leave_signals_to_parent", "machine", "note_machine", "stop_on_signals"]

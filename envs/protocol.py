@@ -463,9 +463,11 @@ def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, 
     written with the run's curves to ``results.json``. ``kwargs`` go to :func:`evaluate`. Returns the path of
     ``results.json``."""
     from envs.replay import load_checkpoint
+    from envs.training import machine
 
     best = load_checkpoint(os.path.join(run_dir, "best.pt"))
     agent.load_state_dict(best["agent"])
+    test_machine = machine(step, kwargs.get("device", "cpu"))  # the test's own CPU: its records are bit-exact there
     t0 = time.time()
     records = evaluate_agent(agent, name, test_set(name)[: args.test_episodes], **kwargs)
     test = aggregate(records, name)
@@ -483,7 +485,12 @@ def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, 
         best_step=best["global_step"],
         test=test,
         test_episodes=records,
-        extra={**extra, "machines": progress.get("machines", []), "test_time_s": time.time() - t0},
+        extra={
+            **extra,
+            "machines": progress.get("machines", []),
+            "test_machine": test_machine,
+            "test_time_s": time.time() - t0,
+        },
     )
     print(f"test on {test['n']} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")
     print(f"results: {path}")

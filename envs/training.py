@@ -109,6 +109,31 @@ def machine(step: int, device) -> dict:
     }
 
 
+def _kind(row: dict) -> tuple:
+    return row["cpu"], tuple(row["cpu_family_model"]), row["torch_cpu_capability"], row["gpu"]
+
+
+def note_machine(progress: dict, step: int, device) -> dict:
+    """Add this process's :func:`machine` row to ``progress["machines"]``. A resumed run on another kind of machine
+    than the one it started on (CPU model, torch's CPU capability, GPU) says so on stderr and in its row
+    (``other_kind_than_start``): floating-point kernels differ between kinds, so from ``step`` on the run is no
+    longer the one an uninterrupted process would have made (bit-exact only on one kind; docs/design.md)."""
+    rows = progress.setdefault("machines", [])
+    row = machine(step, device)
+    if rows and _kind(row) != _kind(rows[0]):
+        row["other_kind_than_start"] = True
+        was, now = rows[0], row
+        print(
+            f"warning: this run started on {was['cpu']} ({was['torch_cpu_capability']}) and goes on from step {step} on "
+            f"{now['cpu']} ({now['torch_cpu_capability']}): from here it is not the run one machine of the first kind "
+            "would have made (the same statistically, not bit for bit)",
+            file=sys.stderr,
+            flush=True,
+        )
+    rows.append(row)
+    return row
+
+
 def stop_on_signals() -> list:
     """The first Ctrl-C (SIGINT) or SIGTERM (``kill``, a cluster's pre-emption notice): the loop finishes its update,
     writes last.pt and exits with 128 + the signal's number (the list holds it). A second Ctrl-C stops at once."""

@@ -366,6 +366,21 @@ def test_results_json_is_plain_json(tmp_path):
     run(SMOKE, tmp_path, "run")
     data = json.loads((tmp_path / "run" / "results.json").read_text())
     assert data["best_step"] in (1000, 2000) and data["train_time_s"] > 0
+    here = envs.machine(0, "cpu")  # the final test names its own CPU: its episodes are bit-exact on that kind
+    assert data["extra"]["test_machine"]["cpu"] == here["cpu"] and data["extra"]["test_machine"]["from_step"] == 2000
+
+
+def test_a_resume_on_another_kind_of_cpu_says_so(capsys, monkeypatch):
+    progress = {}
+    first = envs.note_machine(progress, 0, "cpu")
+    assert "other_kind_than_start" not in first and capsys.readouterr().err == ""
+    again = envs.note_machine(progress, 5000, "cpu")  # the same kind: nothing to say
+    assert "other_kind_than_start" not in again and capsys.readouterr().err == ""
+    progress["machines"][0] = {**first, "cpu": "Intel(R) Xeon(R) Platinum 8480+", "torch_cpu_capability": "AVX512"}
+    other = envs.note_machine(progress, 9000, "cpu")
+    err = capsys.readouterr().err
+    assert other["other_kind_than_start"] is True and [r["from_step"] for r in progress["machines"]] == [0, 5000, 9000]
+    assert "started on Intel(R) Xeon(R) Platinum 8480+ (AVX512) and goes on from step 9000 on" in err
 
 
 def test_ctrl_c_finishes_the_update_writes_last_pt_and_resumes(tmp_path):
