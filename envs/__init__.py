@@ -1,53 +1,35 @@
 """The benchmark: parameterised environments, their parameter spaces, the evaluation protocol, and the machinery
-every training script shares (argument checks, evaluation runs, checkpoints).
+every training script shares and is not the algorithm.
 
 ``import envs`` registers the environments with gymnasium:
 
 * ``CarRacingObstacles-v0`` -- psi = (track turn rate kappa, obstacle probability p), 1000 steps per episode.
 * ``BipedalWalkerTerrain-v0`` -- psi = (friction f, pit frequency rho, slope s), 1600 steps per episode.
 
-The protocol (``envs.protocol``): ``eval_set``/``test_set`` (fixed E_eval/E_test), ``evaluate``, ``iqm``,
-``aggregate``, ``write_results``/``read_results``; ``evaluate_agent`` and ``record_gif`` for a script's agent.
-Training machinery: ``envs.training`` (``check_args``, ``stop_on_signals``, ``PhaseTimer``) and the checkpoints of
-``envs.replay`` (``save_checkpoint``/``restore_checkpoint``).
+One job per module, imports in one direction (``tests/test_envs_imports.py``): ``base`` (names, errors, cores,
+durable writes; imports nothing else of the project) <- ``params`` <- the environments (``walker``,
+``carracing``) and wrappers (``discounted``, ``replay``) <- ``protocol`` (E_eval/E_test, ``evaluate``,
+``aggregate``) <- ``results`` (``results.json``) and ``checkpoints`` (``last.pt``, ``best.pt``, resume) <-
+``training`` (run bookkeeping: argument checks, signals, timers, the run directory, a run's evaluations and
+final test) <- this package, which re-exports what the scripts use.
 """
 
 import gymnasium as gym
 
+from envs.base import ENV_IDS, OBS_KEYS, UsageError, leave_signals_to_parent, save_atomic
 from envs.carracing import CarRacingObstacles
+from envs.checkpoints import checkpoint_note, load_checkpoint, restore_checkpoint, resume_args, save_checkpoint
 from envs.discounted import DiscountedReturn
 from envs.params import ParamSpace, param_space
-from envs.protocol import (
-    EvaluationStopped,
-    ResultsError,
-    aggregate,
-    eval_set,
-    evaluate,
-    evaluate_agent,
-    evaluate_during_training,
-    final_test,
-    git_commit,
-    iqm,
-    read_results,
-    record_gif,
-    test_set,
-    write_results,
-)
-from envs.replay import (
-    EpisodeReplay,
-    checkpoint_note,
-    load_checkpoint,
-    restore_checkpoint,
-    resume_args,
-    save_atomic,
-    save_checkpoint,
-)
+from envs.protocol import EvaluationStopped, aggregate, eval_set, evaluate, evaluate_agent, iqm, record_gif, test_set
+from envs.replay import EpisodeReplay
+from envs.results import ResultsError, git_commit, read_results, write_results
 from envs.training import (
     PhaseTimer,
-    UsageError,
     check_args,
     default_signals,
-    leave_signals_to_parent,
+    evaluate_during_training,
+    final_test,
     machine,
     note_machine,
     open_run,
@@ -55,9 +37,6 @@ from envs.training import (
     stop_on_signals,
 )
 from envs.walker import BipedalWalkerTerrain
-
-OBS_KEYS = {"carracing": "image", "walker": "state"}  # the observation x beside psi = obs["params"]
-ENV_IDS = {"carracing": "CarRacingObstacles-v0", "walker": "BipedalWalkerTerrain-v0"}
 
 if "CarRacingObstacles-v0" not in gym.registry:
     gym.register(id="CarRacingObstacles-v0", entry_point="envs.carracing:CarRacingObstacles", max_episode_steps=1000)

@@ -1,4 +1,4 @@
-"""The benchmark protocol: fixed evaluation sets, the evaluation runner, aggregates and results files.
+"""The benchmark protocol: fixed evaluation sets, the evaluation runner and the aggregates of its records.
 
 Every method is evaluated by this code on the same environments, which is what makes the tables comparable:
 
@@ -15,18 +15,14 @@ Every method is evaluated by this code on the same environments, which is what m
   own pair.
 * **Aggregates.** ``aggregate(records, name)``: mean, std and IQM (``iqm``) of the returns and the paper's
   metrics of that env.
-* **Results.** ``write_results`` / ``read_results``: one ``results.json`` per run, the only input of
-  the report.
+
+``results.json`` is ``envs.results``' job; what a training run does with evaluations is ``envs.training``'s.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import json
 import multiprocessing
-import os
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -36,27 +32,21 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from envs.base import ENV_IDS, OBS_KEYS, leave_signals_to_parent, plain, usable_cores
 from envs.params import param_space
-from envs.training import leave_signals_to_parent
 
 __all__ = [
     "EVAL_SET_SIZE",
     "TEST_SET_SIZE",
-    "SCHEMA_VERSION",
-    "ResultsError",
     "eval_set",
     "test_set",
     "evaluate",
     "iqm",
     "aggregate",
-    "git_commit",
-    "write_results",
-    "read_results",
 ]
 
 EVAL_SET_SIZE = 10
 TEST_SET_SIZE = 500
-SCHEMA_VERSION = 1
 
 Pair = tuple[np.ndarray, int]
 
@@ -103,41 +93,15 @@ test_set.__test__ = False  # type: ignore[attr-defined]
 
 # -- evaluation --------------------------------------------------------------------------------------------------
 def _env_id(name: str) -> str:
-    import envs  # lazily: envs/__init__.py imports this module
-
     try:
-        return envs.ENV_IDS[name]
+        return ENV_IDS[name]
     except KeyError:
-        raise ValueError(f"unknown or unregistered environment {name!r}; registered: {sorted(envs.ENV_IDS)}") from None
-
-
-def _plain(value: Any, where: str = "value") -> Any:
-    """``value`` as plain Python (dict/list/str/int/float/bool/None), for records and JSON."""
-    if isinstance(value, np.generic):  # before the float check: np.float64 subclasses float
-        return value.item()
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist(), where)
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v, f"{where}.{k}") for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return _plain(dataclasses.asdict(value), where)
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"{where}: cannot convert {type(value).__name__} to JSON")
+        raise ValueError(f"unknown or unregistered environment {name!r}; registered: {sorted(ENV_IDS)}") from None
 
 
 def _make_env(env_id: str, kwargs: dict) -> gym.Env:
     leave_signals_to_parent()
     return gym.make(env_id, **kwargs)
-
-
-def _cores() -> int:
-    """The CPU cores this process may use."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def _call(env: gym.Env, method: str, args: tuple, kwargs: dict) -> Any:
@@ -300,7 +264,7 @@ def evaluate(
         return []
     n = min(num_envs, len(todo))
     make_kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
-    processes = min(n, processes or _cores()) if asynchronous else 1
+    processes = min(n, processes or usable_cores()) if asynchronous else 1
     subs = _SubEnvs([functools.partial(_make_env, env_id, make_kwargs) for _ in range(n)], processes, context)
     records: list[dict | None] = [None] * len(todo)
     slot = [-1] * n  # index of the pair sub-env i runs, -1 once it idles
@@ -351,7 +315,7 @@ def evaluate(
                 if not (terminated or truncated):
                     continue
                 psi, seed = todo[slot[i]]
-                info = _plain(info)
+                info = plain(info)
                 info.pop("params", None)
                 record = {
                     "return": ret[i],
@@ -380,8 +344,6 @@ def evaluate(
 def agent_policy(agent, name: str, device="cpu") -> Callable[[Any], Any]:
     """The deterministic policy of a training script's agent, ``obs -> agent.act(x, psi)`` (the mean action)."""
     import torch  # lazily: the environments themselves do not need torch
-
-    from envs import OBS_KEYS
 
     key = OBS_KEYS[name]
 
@@ -430,71 +392,6 @@ def record_gif(agent, name: str, pair, path, *, device="cpu", max_steps: int | N
     images = [Image.fromarray(f) for f in frames[::every]]
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 * every / fps), loop=0)
-
-
-def evaluate_during_training(agent, name: str, pairs, *, step: int, progress: dict, run_dir, writer, args, **kwargs):
-    """One evaluation during training (paper §5): the deterministic policy on E_eval; its mean and std go to
-    ``progress["eval_curve"]`` and TensorBoard, and a new best mean saves the weights as ``best.pt`` (model
-    selection). With ``args.capture_video`` the first pair's episode is saved as a GIF. ``kwargs`` go to
-    :func:`evaluate` (``device`` to the policy; ``stop``, a trainer's stop request). Returns False where ``stop``
-    ended it early (nothing recorded: the resumed run evaluates this step first), else True."""
-    from envs.replay import save_atomic
-
-    try:
-        returns = np.array([r["return"] for r in evaluate_agent(agent, name, pairs, **kwargs)])
-    except EvaluationStopped:
-        return False
-    if args.capture_video:
-        gif = os.path.join(run_dir, "videos", f"eval_{step}.gif")
-        record_gif(agent, name, pairs[0], gif, device=kwargs.get("device", "cpu"), max_steps=kwargs.get("max_steps"))
-    progress["eval_curve"].append((step, float(returns.mean()), float(returns.std())))
-    writer.add_scalar("eval/mean_return", returns.mean(), step)
-    writer.add_scalar("eval/std_return", returns.std(), step)
-    writer.add_scalar("eval/iqm_return", iqm(returns), step)
-    if progress["best"] is None or returns.mean() > progress["best"][1]:
-        progress["best"] = (step, float(returns.mean()))
-        weights = {"agent": agent.state_dict(), "global_step": step, "args": dataclasses.asdict(args)}
-        save_atomic(weights, os.path.join(run_dir, "best.pt"))
-    return True
-
-
-def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, writer, step: int, extra: dict, **kwargs):
-    """The final test (paper §5): ``best.pt`` on the first ``args.test_episodes`` pairs of E_test, aggregated and
-    written with the run's curves to ``results.json``. ``kwargs`` go to :func:`evaluate`. Returns the path of
-    ``results.json``."""
-    from envs.replay import load_checkpoint
-    from envs.training import machine
-
-    best = load_checkpoint(os.path.join(run_dir, "best.pt"))
-    agent.load_state_dict(best["agent"])
-    test_machine = machine(step, kwargs.get("device", "cpu"))  # the test's own CPU: its records are bit-exact there
-    t0 = time.time()
-    records = evaluate_agent(agent, name, test_set(name)[: args.test_episodes], **kwargs)
-    test = aggregate(records, name)
-    for k, v in test.items():
-        writer.add_scalar(f"test/{k}", v, step)
-    path = write_results(
-        os.path.join(run_dir, "results.json"),
-        args=dataclasses.asdict(args),
-        env=name,
-        method=method,
-        seed=args.seed,
-        train_time_s=progress["train_time"],
-        eval_curve=progress["eval_curve"],
-        curriculum_curve=progress["curriculum_curve"],
-        best_step=best["global_step"],
-        test=test,
-        test_episodes=records,
-        extra={
-            **extra,
-            "machines": progress.get("machines", []),
-            "test_machine": test_machine,
-            "test_time_s": time.time() - t0,
-        },
-    )
-    print(f"test on {test['n']} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")
-    print(f"results: {path}")
-    return path
 
 
 # -- aggregates --------------------------------------------------------------------------------------------------
@@ -570,131 +467,3 @@ def aggregate(records: Sequence[Mapping], name: str) -> dict:
 
 
 # -- results.json ------------------------------------------------------------------------------------------------
-class ResultsError(ValueError):
-    """A results file that cannot be read: malformed, truncated, or missing required keys."""
-
-
-_REQUIRED = (
-    "schema_version",
-    "args",
-    "git_commit",
-    "env",
-    "method",
-    "seed",
-    "train_time_s",
-    "eval_curve",
-    "curriculum_curve",
-    "best_step",
-    "test",
-    "test_episodes",
-)
-
-
-def git_commit(path: str | os.PathLike | None = None) -> str:
-    """The commit checked out in the repository containing ``path`` (default: this project), or ``"unknown"``."""
-    where = Path(path) if path is not None else Path(__file__).resolve().parent
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
-
-
-def _git_dirty(path: Path) -> bool | None:
-    """Whether tracked files differ from the commit (None outside a repository)."""
-    try:
-        out = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=path, capture_output=True, text=True, timeout=10
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return bool(out.stdout.strip()) if out.returncode == 0 else None
-
-
-def write_results(
-    path: str | os.PathLike,
-    *,
-    args: Mapping | Any,
-    env: str,
-    method: str,
-    seed: int,
-    train_time_s: float,
-    eval_curve: Sequence[tuple[int, float, float]],
-    curriculum_curve: Sequence[tuple[int, Mapping]],
-    best_step: int | None,
-    test: Mapping,
-    test_episodes: Sequence[Mapping],
-    commit: str | None = None,
-    extra: Mapping | None = None,
-) -> Path:
-    """Write a run's ``results.json`` atomically (temp file in the same directory, then ``os.replace``).
-
-    ``args``: the run's arguments (a dict or a dataclass such as the tyro ``Args``). ``eval_curve``: ``(step, mean,
-    std)`` of E_eval returns. ``curriculum_curve``: ``(step, {...})`` with the curriculum's bounds or distribution
-    summary. ``test``: :func:`aggregate` of ``test_episodes`` (the records of :func:`evaluate` on E_test).
-    ``commit`` defaults to :func:`git_commit`; ``extra`` is stored as is under ``"extra"``. numpy values become
-    plain Python; NaN/Infinity are written as Python's json writes them (and reads them back).
-    """
-    path = Path(path)
-    repo = Path(__file__).resolve().parent
-    data = {
-        "schema_version": SCHEMA_VERSION,
-        "args": _plain(args, "args"),
-        "git_commit": commit if commit is not None else git_commit(repo),
-        "git_dirty": _git_dirty(repo) if commit is None else None,
-        "env": env,
-        "method": method,
-        "seed": _plain(seed, "seed"),
-        "train_time_s": float(train_time_s),
-        "eval_curve": [[int(s), float(m), float(sd)] for s, m, sd in eval_curve],
-        "curriculum_curve": [[int(s), _plain(summary, "curriculum_curve")] for s, summary in curriculum_curve],
-        "best_step": None if best_step is None else int(best_step),
-        "test": _plain(test, "test"),
-        "test_episodes": _plain(list(test_episodes), "test_episodes"),
-        "extra": _plain(extra, "extra") if extra is not None else {},
-    }
-    text = json.dumps(data, indent=1)  # serialise before touching the file: a failure leaves the old one intact
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"  # open(), not mkstemp: the umask's mode (0644), not 0600
-    try:
-        with open(tmp, "w") as f:
-            f.write(text + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    from envs.replay import fsync_dir
-
-    fsync_dir(path.parent)  # the rename itself on disk
-    return path
-
-
-def read_results(path: str | os.PathLike) -> dict:
-    """Read a ``results.json``; raise :class:`ResultsError` naming the file if it is malformed or incomplete.
-
-    Returns the stored dict (JSON types: curves are lists of lists).
-    """
-    path = Path(path)
-    text = path.read_text()
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ResultsError(f"{path}: not valid JSON (truncated or corrupt?): {e}") from None
-    if not isinstance(data, dict):
-        raise ResultsError(f"{path}: expected a JSON object, got {type(data).__name__}")
-    missing = [k for k in _REQUIRED if k not in data]
-    if missing:
-        raise ResultsError(f"{path}: missing required keys {missing}")
-    if data["schema_version"] != SCHEMA_VERSION:
-        raise ResultsError(f"{path}: schema_version {data['schema_version']!r}, this code reads {SCHEMA_VERSION}")
-    if not isinstance(data["test"], dict) or not isinstance(data["test_episodes"], list):
-        raise ResultsError(f"{path}: 'test' must be an object and 'test_episodes' a list")
-    for key, width in (("eval_curve", 3), ("curriculum_curve", 2)):
-        rows = data[key]
-        if not isinstance(rows, list) or any(not isinstance(r, list) or len(r) != width for r in rows):
-            raise ResultsError(f"{path}: {key!r} must be a list of {width}-element lists")
-    if not all(isinstance(r[1], dict) for r in data["curriculum_curve"]):
-        raise ResultsError(f"{path}: 'curriculum_curve' entries must be [step, {{...}}]")
-    return data

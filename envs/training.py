@@ -1,7 +1,9 @@
-"""What every training script shares and is not the algorithm: argument checks, Ctrl-C/SIGTERM handling, phase timers.
+"""Run bookkeeping, what every training script shares and is not the algorithm: argument checks, Ctrl-C/SIGTERM
+handling, phase timers, the machine rows, the run directory and its lock, the progress line, and a run's
+evaluations on E_eval and its final test on E_test.
 
-The evaluation runs (``evaluate_agent``, ``record_gif``) live beside ``evaluate`` in ``envs.protocol``, the
-checkpoint I/O (``save_checkpoint``, ``restore_checkpoint``) beside the episode replay in ``envs.replay``.
+The evaluation runner and the sets are ``envs.protocol``'s, checkpoints ``envs.checkpoints``', ``results.json``
+``envs.results``'.
 """
 
 from __future__ import annotations
@@ -9,7 +11,6 @@ from __future__ import annotations
 import atexit
 import dataclasses
 import fcntl
-import multiprocessing
 import os
 import signal
 import socket
@@ -18,11 +19,13 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
+import numpy as np
+
+from envs.base import UsageError, save_atomic, usable_cores
+from envs.checkpoints import load_checkpoint
 from envs.params import param_space
-
-
-class UsageError(Exception):
-    """Bad arguments or an unreadable checkpoint: the scripts report it as one line and exit with code 2."""
+from envs.protocol import EvaluationStopped, aggregate, eval_set, evaluate_agent, iqm, record_gif, test_set
+from envs.results import write_results
 
 
 def check_args(args, curriculum_checks: Callable[[Any, int], Iterable[tuple[str, bool, Any]]] | None = None) -> None:
@@ -31,8 +34,6 @@ def check_args(args, curriculum_checks: Callable[[Any, int], Iterable[tuple[str,
     ``curriculum_checks(args, batch_size)``: the script's own ``(message, ok, value)`` triples (it may also raise a
     ``ValueError`` that names a parameter and its range); the first failure is reported.
     """
-    from envs.protocol import eval_set, test_set  # lazily: envs.protocol is imported after this module
-
     param_space(args.env)  # an unknown env is a ValueError naming the known ones
     batch_size = args.num_envs * args.num_steps
     n_eval, n_test = len(eval_set(args.env)), len(test_set(args.env))
@@ -87,8 +88,6 @@ def machine(step: int, device) -> dict:
 
     import torch
 
-    from envs.protocol import _cores  # lazily: envs.protocol is imported after this module
-
     cpuinfo = {}
     try:  # the first processor's block: the CPU's name, and its family and model as lscpu shows them
         with open("/proc/cpuinfo") as f:
@@ -103,7 +102,7 @@ def machine(step: int, device) -> dict:
         "started_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
         "cpu": cpuinfo.get("model name") or platform.processor() or platform.machine(),
         "cpu_family_model": [cpuinfo.get("cpu family"), cpuinfo.get("model")],
-        "cpus": _cores(),
+        "cpus": usable_cores(),
         "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "gpu": torch.cuda.get_device_name(device) if torch.device(device).type == "cuda" else None,
     }
@@ -152,14 +151,6 @@ def stop_on_signals() -> list:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return requested
-
-
-def leave_signals_to_parent() -> None:
-    """In a worker process (a vector env's or an evaluation's sub-env): Ctrl-C and SIGTERM, which Slurm sends to
-    every process of a job, are the parent's to handle; it closes its workers in order when it stops."""
-    if multiprocessing.parent_process() is not None:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def default_signals() -> None:
@@ -238,3 +229,64 @@ def print_progress(step: int, total: int, sps: int, progress: dict, curriculum: 
         f"step {step}/{total} | SPS {sps} | return {last:.1f} | best eval {best:.1f} | {curriculum} | ETA {eta_s / 60:.1f} min"
     )
     print(line, flush=True)
+
+
+# -- evaluations of a training run -------------------------------------------------------------------------------
+def evaluate_during_training(agent, name: str, pairs, *, step: int, progress: dict, run_dir, writer, args, **kwargs):
+    """One evaluation during training (paper §5): the deterministic policy on E_eval; its mean and std go to
+    ``progress["eval_curve"]`` and TensorBoard, and a new best mean saves the weights as ``best.pt`` (model
+    selection). With ``args.capture_video`` the first pair's episode is saved as a GIF. ``kwargs`` go to
+    :func:`evaluate` (``device`` to the policy; ``stop``, a trainer's stop request). Returns False where ``stop``
+    ended it early (nothing recorded: the resumed run evaluates this step first), else True."""
+    try:
+        returns = np.array([r["return"] for r in evaluate_agent(agent, name, pairs, **kwargs)])
+    except EvaluationStopped:
+        return False
+    if args.capture_video:
+        gif = os.path.join(run_dir, "videos", f"eval_{step}.gif")
+        record_gif(agent, name, pairs[0], gif, device=kwargs.get("device", "cpu"), max_steps=kwargs.get("max_steps"))
+    progress["eval_curve"].append((step, float(returns.mean()), float(returns.std())))
+    writer.add_scalar("eval/mean_return", returns.mean(), step)
+    writer.add_scalar("eval/std_return", returns.std(), step)
+    writer.add_scalar("eval/iqm_return", iqm(returns), step)
+    if progress["best"] is None or returns.mean() > progress["best"][1]:
+        progress["best"] = (step, float(returns.mean()))
+        weights = {"agent": agent.state_dict(), "global_step": step, "args": dataclasses.asdict(args)}
+        save_atomic(weights, os.path.join(run_dir, "best.pt"))
+    return True
+
+
+def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, writer, step: int, extra: dict, **kwargs):
+    """The final test (paper §5): ``best.pt`` on the first ``args.test_episodes`` pairs of E_test, aggregated and
+    written with the run's curves to ``results.json``. ``kwargs`` go to :func:`evaluate`. Returns the path of
+    ``results.json``."""
+    best = load_checkpoint(os.path.join(run_dir, "best.pt"))
+    agent.load_state_dict(best["agent"])
+    test_machine = machine(step, kwargs.get("device", "cpu"))  # the test's own CPU: its records are bit-exact there
+    t0 = time.time()
+    records = evaluate_agent(agent, name, test_set(name)[: args.test_episodes], **kwargs)
+    test = aggregate(records, name)
+    for k, v in test.items():
+        writer.add_scalar(f"test/{k}", v, step)
+    path = write_results(
+        os.path.join(run_dir, "results.json"),
+        args=dataclasses.asdict(args),
+        env=name,
+        method=method,
+        seed=args.seed,
+        train_time_s=progress["train_time"],
+        eval_curve=progress["eval_curve"],
+        curriculum_curve=progress["curriculum_curve"],
+        best_step=best["global_step"],
+        test=test,
+        test_episodes=records,
+        extra={
+            **extra,
+            "machines": progress.get("machines", []),
+            "test_machine": test_machine,
+            "test_time_s": time.time() - t0,
+        },
+    )
+    print(f"test on {test['n']} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")
+    print(f"results: {path}")
+    return path

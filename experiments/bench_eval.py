@@ -51,8 +51,6 @@ def main() -> None:
     import torch
 
     import envs
-    import envs.replay
-    import envs.training
 
     spec = importlib.util.spec_from_file_location("script", Path(cli.root) / SCRIPTS[cli.env])
     script = importlib.util.module_from_spec(spec)
@@ -65,8 +63,8 @@ def main() -> None:
     env.close()
     if cli.checkpoint:
         try:
-            agent.load_state_dict(envs.replay.load_checkpoint(cli.checkpoint)["agent"])
-        except (envs.training.UsageError, KeyError, RuntimeError) as e:  # unreadable, foreign, another agent's
+            agent.load_state_dict(envs.load_checkpoint(cli.checkpoint)["agent"])
+        except (envs.UsageError, KeyError, RuntimeError) as e:  # unreadable, foreign, another agent's
             parser.error(f"--checkpoint {cli.checkpoint}: {type(e).__name__}: {e}")
     policy = envs.protocol.agent_policy(agent, cli.env)
     inference = [0.0]

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs.protocol import SCHEMA_VERSION
+from envs.results import SCHEMA_VERSION
 
 NAMES = ["walker", "carracing"]  # the sets need only the parameter spaces, not the environments
 ROOT = Path(__file__).resolve().parents[1]
@@ -326,14 +326,14 @@ def test_evaluate_default_layout_is_one_process_per_core(walker_pairs, reference
         envs.protocol, "_SubEnvs", lambda fns, processes, context: layouts.append(processes) or real(fns, processes, context)
     )
     for cores in (8, 2, 1):
-        monkeypatch.setattr(envs.protocol, "_cores", lambda cores=cores: cores)
+        monkeypatch.setattr(envs.protocol, "usable_cores", lambda cores=cores: cores)
         records = envs.evaluate(_policy, "walker", walker_pairs, num_envs=3, max_steps=MAX_STEPS)
         assert [r["return"] for r in records] == [ref[0] for ref in reference]
     assert layouts == [3, 2, 1]
     monkeypatch.undo()
     monkeypatch.delattr(os, "sched_getaffinity", raising=False)  # e.g. macOS
     monkeypatch.setattr(os, "cpu_count", lambda: None)
-    assert envs.protocol._cores() == 1
+    assert envs.base.usable_cores() == 1
 
 
 def test_evaluate_carracing_records_do_not_depend_on_the_processes():

@@ -1,0 +1,85 @@
+"""Checkpoints: ``last.pt`` (what a resumed run needs to continue exactly), ``best.pt``, reading them back with
+clear errors, and a resumed run's arguments."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import random
+
+import numpy as np
+
+from envs.base import UsageError, save_atomic
+
+
+def load_checkpoint(path) -> dict:
+    """A checkpoint written by :func:`save_checkpoint` (or ``best.pt``); an unreadable file is a ``UsageError``."""
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)  # our own file: it holds RNG states and args
+    except Exception as e:  # a truncated or foreign file: say which and why, not a pickle traceback
+        raise UsageError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from None
+
+
+def resume_args(args, args_class):
+    """A resumed run (``args.resume``) continues in its own directory with its saved arguments, and with
+    ``--total-timesteps`` where given (the run is extended or shortened); a new run gets the paper's 1M steps
+    unless ``--total-timesteps`` says otherwise. Returns ``(args, the checkpoint or None)``."""
+    ckpt = None
+    if args.resume is not None:
+        ckpt = load_checkpoint(args.resume)
+        run_dir = os.path.dirname(os.path.abspath(args.resume))
+        best = ckpt.get("progress", {}).get("best")
+        if best is not None and not os.path.exists(os.path.join(run_dir, "best.pt")):
+            # say so now, not after the remaining steps, when the final test would look for it
+            raise UsageError(
+                f"{args.resume}: the run's best.pt (step {best[0]}, which its final test uses) is not beside it in {run_dir}"
+            )
+        runs_dir, run_name = os.path.split(run_dir)  # wherever the run now lies
+        overrides = {"resume": args.resume, "runs_dir": runs_dir, "run_name": run_name}
+        if args.total_timesteps is not None:
+            overrides["total_timesteps"] = args.total_timesteps
+        args = args_class(**{**ckpt["args"], **overrides})
+        print(f"resumed {args.resume} at step {ckpt['global_step']}", flush=True)
+    if args.total_timesteps is None:
+        args.total_timesteps = 1_000_000
+    return args, ckpt
+
+
+def save_checkpoint(path, *, args, agent, optimizer, curriculum, vec, **loop) -> None:
+    """``last.pt``: what a resumed run needs to continue exactly -- the models, the curriculum, the RNG states, the
+    arguments, every env's episode record (``EpisodeReplay``) and the loop's own state ``loop`` (global_step,
+    iteration, progress, queued, episode_x0). :func:`restore_checkpoint` reads it back."""
+    import torch
+
+    rng = {"python": random.getstate(), "torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state_all()}
+    state = {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "curriculum": curriculum.state_dict()}
+    state.update(rng=rng, args=dataclasses.asdict(args), env_records=vec.get_attr("record"), **loop)
+    save_atomic(state, path)
+
+
+def restore_checkpoint(ckpt: dict, *, agent, optimizer, curriculum, vec, device):
+    """The counterpart of :func:`save_checkpoint`: models, curriculum and RNG states as they were, every env rebuilt
+    mid-episode and its next episode's psi queued again. Returns the vector env's current observation."""
+    import torch
+
+    agent.load_state_dict(ckpt["agent"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    curriculum.load_state_dict(ckpt["curriculum"])
+    random.setstate(ckpt["rng"]["python"])
+    torch.set_rng_state(ckpt["rng"]["torch"])
+    if device.type == "cuda" and ckpt["rng"]["cuda"]:
+        torch.cuda.set_rng_state_all(ckpt["rng"]["cuda"])
+    for i, record in enumerate(ckpt["env_records"]):
+        next_obs, _ = vec.reset(options={"reset_mask": np.arange(vec.num_envs) == i, "replay": record})
+    vec.set_attr("next_params", list(np.array(ckpt["queued"])))
+    return next_obs
+
+
+def checkpoint_note(run_dir) -> str:
+    """What a run stopped by an error can continue from, for its error message."""
+    path = os.path.join(run_dir, "last.pt")
+    if not os.path.exists(path):
+        return f"no checkpoint was written yet (last.pt comes every --checkpoint-freq updates) in {run_dir}"
+    return f"the last good checkpoint is {path} (step {load_checkpoint(path)['global_step']})"
