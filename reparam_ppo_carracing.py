@@ -18,11 +18,6 @@ from torch.distributions.normal import Normal
 import envs
 
 
-def fill_defaults(args):
-    """The defaults that depend on the env (the baselines' --env); this script has one env and its Args has them."""
-    return args
-
-
 @dataclass
 class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
@@ -221,6 +216,8 @@ def make_agent(args, obs_space, action_space):
     return Agent(obs_space, action_space, bf16=args.bf16)
 
 
+# psi = (kappa, p): psi_min = (0.31, 0.05), psi_max = (0.71, 0.13), psi_0 = (0.32, 0.051) (paper §4.1 and table 3;
+# envs/params.py). p's range is a fifth of kappa's: in raw units the paper's step moves p 25 times as fast.
 # === the curriculum: Reparam (paper §4.2 "Curriculum Critic", Algorithm 1 lines 5-8) ===
 def method_name(args):
     return "reparam-a" if args.bidirectional else "reparam-m" if args.beta > 0 else "reparam"

@@ -202,6 +202,8 @@ def make_agent(args, obs_space, action_space):
     return Agent(obs_space, action_space)
 
 
+# psi = (f, rho, s): psi_min = (2.0, 0.0, 0.0), psi_max = (3.0, 0.2, 0.01), psi_0 = (2.1, 0.02, 0.001) (paper §4.1 and
+# table 4; envs/params.py). f's range is 100 times s's: in raw units the paper's step moves s 10^4 times as fast.
 # === the curriculum: Reparam (paper §4.2 "Curriculum Critic", Algorithm 1 lines 5-8) ===
 def method_name(args):
     return "reparam-a" if args.bidirectional else "reparam-m" if args.beta > 0 else "reparam"
