@@ -24,6 +24,12 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
   parameter over training, mean over seeds (paper figure 5);
 * ``summary.json``: the numbers of the tables, and the git commit of every run.
 
+Several RUNS_DIRs may be given (e.g. ``results/walker results/walker_normalized``). A run trained with a
+variant of its method's defaults is a method of its own: ``--bound-rule normalized`` makes ``reparam`` the method
+``reparam+normalized`` ("Reparam (normalized)"), ``--beta-pull`` adds ``+pull``; such a row sits after its base
+method's, and its "paper" cells are its base method's (the paper's claim about the method). ``--methods`` takes
+these names too.
+
 ``--readme README.md`` also writes each table into that file, between the lines ``<!-- report:NAME -->`` and
 ``<!-- /report:NAME -->`` (NAME: a table above, e.g. ``paper_walker``), so a README's table is the report's.
 ``--check`` writes nothing: it regenerates the report in a temporary directory and exits 1, naming each file,
@@ -123,32 +129,63 @@ PAPER = {
 
 
 # -- reading ----------------------------------------------------------------------------------------------------
+VARIANTS = {"normalized": "normalized", "pull": "beta pull"}  # a method's variant -> its label's words
+
+
 def canonical_method(name: str) -> str:
     return ALIASES.get(name, name)
 
 
+def run_method(r: dict) -> str:
+    """The grid's method of a results.json: its method, with ``+normalized`` / ``+pull`` for those variants."""
+    args = r.get("args") or {}
+    suffix = "+normalized" * (args.get("bound_rule") == "normalized") + "+pull" * bool(args.get("beta_pull"))
+    return canonical_method(r["method"]) + suffix
+
+
+def base_method(method: str) -> str:
+    return method.split("+")[0]
+
+
 def label(method: str) -> str:
-    return LABELS.get(method, method)
+    base, *variants = method.split("+")
+    text = LABELS.get(base, base)
+    return f"{text} ({', '.join(VARIANTS.get(v, v) for v in variants)})" if variants else text
 
 
 def method_order(env: str, methods) -> list[str]:
-    """The paper's order (sweep.METHODS, the env's ablations last), then any other method names found, alphabetically."""
+    """The paper's order (sweep.METHODS, the env's ablations last), each method's variants after it, then any other
+    method names found, alphabetically."""
     ablations = ABLATIONS.get(env, ())
-    known = [m for m in METHODS if m in methods and m not in ablations] + [m for m in ablations if m in methods]
-    return known + sorted(m for m in methods if m not in METHODS)
+    bases = [m for m in METHODS if m not in ablations] + [m for m in ablations]
+    known = [m for b in bases for m in sorted(x for x in methods if base_method(x) == b)]
+    return known + sorted(m for m in methods if m not in known)
 
 
-def load_runs(runs_dir: Path, warnings: list[str]) -> dict:
-    """``{env: {method: {seed: results}}}`` from every results.json below ``runs_dir``."""
+def parse_report_methods(spec: str) -> list[str]:
+    """As the sweep's --methods, but a method may carry variants (``reparam+normalized``)."""
+    out = []
+    for name in spec.split(","):
+        base, *variants = name.strip().split("+")
+        bad = [v for v in variants if v not in VARIANTS]
+        if bad:
+            raise UsageError(f"--methods: unknown variant {bad[0]!r} in {name.strip()!r}; variants: {', '.join(VARIANTS)}")
+        out += [m + "".join(f"+{v}" for v in variants) for m in parse_methods(base)]
+    return out
+
+
+def load_runs(runs_dirs, warnings: list[str]) -> dict:
+    """``{env: {method: {seed: results}}}`` from every results.json below each of ``runs_dirs``."""
     grid: dict = {}
     paths: dict = {}
-    for path in sorted(runs_dir.rglob("results.json")):
+    runs_dirs = [runs_dirs] if isinstance(runs_dirs, (str, Path)) else runs_dirs
+    for path in sorted(p for d in runs_dirs for p in Path(d).rglob("results.json")):
         try:
             r = envs.read_results(path)
         except (envs.ResultsError, OSError, UnicodeDecodeError) as e:
             warnings.append(f"skipped an unreadable results file: {e}")
             continue
-        env, method, seed = r["env"], canonical_method(r["method"]), r["seed"]
+        env, method, seed = r["env"], run_method(r), r["seed"]
         key = (env, method, seed)
         if key in paths:  # two runs of one grid cell: keep the newer, say so
             old = paths[key]
@@ -343,13 +380,15 @@ def ordering(low: float, high: float, paper: float | None) -> str:
 
 def comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, boot_seed: int) -> dict:
     """``{reference: {method: {diff, low, high, paper, ordering, paper_in_ci}}}``: every method's reward minus the
-    reference's, with a bootstrap CI, against the paper's difference; references: the paper's best method, Vanilla."""
+    reference's, with a bootstrap CI, against the paper's difference; references: the paper's best method, Vanilla
+    and Random (domain randomisation, the method a curriculum has to beat), where they were run."""
     returns = {}
     for m in methods:
         runs = [found[m][s] for s in seeds if s in found.get(m, {})]
         returns[m] = [x for x in seed_returns(runs) if x.size]
     paper = PAPER.get(env, {})
-    references = [r for r in dict.fromkeys((paper_best(env, methods), "vanilla")) if r in methods and returns[r]]
+    wanted = (paper_best(env, methods), "vanilla", "random")
+    references = [r for r in dict.fromkeys(wanted) if r in methods and returns[r]]
     out = {}
     for ref in references:
         out[ref] = {}
@@ -358,7 +397,8 @@ def comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, 
                 continue
             rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{m}-{ref}".encode()]))
             diff, low, high = bootstrap_difference(returns[m], returns[ref], n_boot=n_boot, rng=rng)
-            theirs = paper[m][1] - paper[ref][1] if m in paper and ref in paper else None
+            m0, ref0 = base_method(m), base_method(ref)
+            theirs = paper[m0][1] - paper[ref0][1] if m0 in paper and ref0 in paper and m0 != ref0 else None
             out[ref][m] = {
                 "diff": diff,
                 "low": low,
@@ -446,7 +486,7 @@ def signed(value: float) -> str:
 
 def first_ablation(env: str, s: dict) -> int | None:
     """Index of the first ablation among the rows (one table row per method), where the "ablations" line goes."""
-    return next((i for i, row in enumerate(s["rows"]) if row["method"] in ABLATIONS.get(env, ())), None)
+    return next((i for i, row in enumerate(s["rows"]) if base_method(row["method"]) in ABLATIONS.get(env, ())), None)
 
 
 def row_label(row: dict) -> str:
@@ -572,7 +612,7 @@ def paper_table(env: str, s: dict):
     header = ["method", "reward", "IQM [95% CI]", *(title for _, title, _ in METRICS[env]), f"training time ({unit})"]
     rows = []
     for row in s["rows"]:
-        paper = PAPER[env].get(row["method"])
+        paper = PAPER[env].get(base_method(row["method"]))
         ours_time = row["train_time_min"] / (60 if unit == "h" else 1)
         ci = f" [{fmt(row['ci_low'], '{:.0f}')}, {fmt(row['ci_high'], '{:.0f}')}]" if math.isfinite(row["ci_low"]) else ""
         both = lambda ours, theirs, spec: f"{ours} / {'n/a' if theirs is None else spec.format(theirs)}"  # noqa: E731
@@ -716,7 +756,7 @@ def curriculum_keys(env: str, s: dict, grid: dict) -> dict:
     names = envs.param_space(env).names
     out = {}
     for row in s["rows"]:
-        if row["method"] in NO_CURRICULUM:
+        if base_method(row["method"]) in NO_CURRICULUM:
             continue
         keys = set()
         for seed in row["seeds"]:
@@ -811,7 +851,7 @@ def _jsonable(value):
 
 def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("runs_dir", help="directory searched recursively for results.json files")
+    parser.add_argument("runs_dir", nargs="+", help="directories searched recursively for results.json files")
     parser.add_argument("--out", required=True, help="output directory of the tables and figures")
     parser.add_argument("--env", default=None, help=f"{', '.join(ENVS)} or both (default: every env found)")
     parser.add_argument("--methods", default=None, help="expected methods (comma list or all): missing ones are flagged")
@@ -824,12 +864,13 @@ def parse_args(argv):
     args = parser.parse_args(argv)
     try:
         envs_wanted = parse_envs(args.env) if args.env else None
-        methods = parse_methods(args.methods) if args.methods else None
+        methods = parse_report_methods(args.methods) if args.methods else None
         seeds = parse_seeds(args.seeds) if args.seeds else None
         if args.bootstrap < 1:
             raise UsageError(f"--bootstrap must be >= 1, got {args.bootstrap}")
-        if not Path(args.runs_dir).is_dir():
-            raise UsageError(f"RUNS_DIR {args.runs_dir} is not a directory")
+        for d in args.runs_dir:
+            if not Path(d).is_dir():
+                raise UsageError(f"RUNS_DIR {d} is not a directory")
         if args.readme and not Path(args.readme).is_file():
             raise UsageError(f"--readme {args.readme} is not a file")
         if args.check and not Path(args.out).is_dir():
@@ -842,15 +883,15 @@ def parse_args(argv):
 def generate(args, out: Path, envs_wanted, methods, seeds) -> int:
     """Every table and figure of the report, written to ``out``; 1 when no results.json is usable."""
     warnings: list[str] = []
-    grid = load_runs(Path(args.runs_dir), warnings)
+    grid = load_runs([Path(d) for d in args.runs_dir], warnings)
     summary = build(grid, envs_wanted, methods, seeds, args.bootstrap, args.bootstrap_seed, warnings)
     for w in warnings:
         print(f"report: warning: {w}", file=sys.stderr)
     if not summary:
-        print(f"report: error: no usable results.json below {args.runs_dir}", file=sys.stderr)
+        print(f"report: error: no usable results.json below {' '.join(args.runs_dir)}", file=sys.stderr)
         return 1
 
-    doc = [f"# Results ({args.runs_dir})", ""]
+    doc = [f"# Results ({' '.join(args.runs_dir)})", ""]
     if warnings:
         doc += ["**Warnings** (incomplete or mixed grids are marked in the tables, never averaged silently):", ""]
         doc += [f"- {w}" for w in warnings] + [""]

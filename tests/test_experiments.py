@@ -44,14 +44,14 @@ def episode(ret, seed, walking_steps):
     }
 
 
-def write_run(root, method, seed, shift, train_time_s, steps=(1000, 2000, 3000), upper=True):
+def write_run(root, method, seed, shift, train_time_s, steps=(1000, 2000, 3000), upper=True, **run_args):
     records = [episode(r + shift, 100 + i, 10 * seed) for i, r in enumerate(BASE)]
     eval_curve = [(s, shift + s / 100, 1.0) for s in steps]
     bounds = lambda s: {"upper_f": 2.1 + s * 1e-5, "upper_rho": 0.02 + s * 1e-6, "upper_s": 0.001, "grad_f": -0.1}
     curriculum = [(s, bounds(s)) for s in steps] if upper else []  # Reparam-like bounds growing with the step
     return envs.write_results(
         root / f"walker__{method}__{seed}" / "results.json",
-        args={"total_timesteps": 3000, "seed": seed},
+        args={"total_timesteps": 3000, "seed": seed, **run_args},
         env="walker",
         method=method,
         seed=seed,
@@ -86,6 +86,30 @@ def md_row(path, first_cell):
         if cells[0] == first_cell:
             return cells
     raise AssertionError(f"no row {first_cell!r} in {path}:\n{path.read_text()}")
+
+
+def test_a_variant_of_a_method_is_a_row_of_its_own_after_its_base(tmp_path):
+    """Runs of two directories: the paper's rule and --bound-rule normalized (with and without --beta-pull) of one
+    method are three rows, and Random is a reference of the orderings; --methods names variants."""
+    paper_dir, norm_dir = tmp_path / "paper", tmp_path / "normalized"
+    for seed in (1, 2):
+        write_run(paper_dir, "reparam", seed, 0.0, 60.0)
+        write_run(paper_dir, "random", seed, 40.0, 60.0, upper=False)
+        write_run(norm_dir, "reparam", seed, 50.0, 60.0, bound_rule="normalized")
+        write_run(norm_dir / "pull", "reparam", seed, 20.0, 60.0, bound_rule="normalized", beta_pull=True)
+    argv = [str(paper_dir), str(norm_dir), "--out", str(tmp_path / "out"), "--bootstrap", "200", "--no-figures"]
+    assert report.main(argv) == 0
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())["envs"]["walker"]
+    assert s["methods"] == ["random", "reparam", "reparam+normalized", "reparam+normalized+pull"]
+    orderings = tmp_path / "out" / "orderings_walker.md"
+    row = md_row(orderings, "Reparam (normalized)")
+    assert row[1].startswith("+50") and row[2] == "n/a"  # against its own base: the paper says nothing
+    assert "Δ vs Random [95% CI]" in orderings.read_text()
+    assert md_row(tmp_path / "out" / "paper_walker.md", "Reparam (normalized, beta pull)")[1].endswith("/ 127 ± 136")
+    assert report.main([*argv[:2], "--out", str(tmp_path / "o2"), "--methods", "reparam+normalized", "--no-figures"]) == 0
+    assert json.loads((tmp_path / "o2" / "summary.json").read_text())["envs"]["walker"]["methods"] == ["reparam+normalized"]
+    with pytest.raises(SystemExit):
+        report.main([*argv[:2], "--out", str(tmp_path / "o3"), "--methods", "reparam+fast"])
 
 
 def test_report_numbers(synthetic, tmp_path, capsys):
