@@ -13,6 +13,7 @@ import torch
 import torch.nn as nn
 import torch.optim as optim
 import tyro
+from torch.distributions.beta import Beta
 from torch.distributions.normal import Normal
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # `python baselines/x.py`: envs/ is one up
@@ -88,6 +89,8 @@ class Args:
     """the maximum norm for the gradient clipping"""
     target_kl: Optional[float] = None
     """the target KL divergence threshold"""
+    policy: Literal["gaussian", "beta"] = "gaussian"
+    """the action distribution: gaussian (clipped to the action box, the paper's PPO) or beta (on the box)"""
     bf16: bool = False
     """if toggled, the Nature CNN runs in bfloat16 (autocast; weights and optimizer state stay fp32; docs/performance.md)"""
 
@@ -134,15 +137,23 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
     return layer
 
 
+BETA_EPS = 1e-6  # --policy beta: u is kept in [BETA_EPS, 1 - BETA_EPS]
+
+
 # === end of shared block 1 ===
 
 
 class MLPAgent(nn.Module):
-    """MLP actor-critic on concat(x, psi); psi is a separate input so that V(x, psi) is differentiable in psi."""
+    """MLP actor-critic on concat(x, psi); psi is a separate input so that V(x, psi) is differentiable in psi.
 
-    def __init__(self, obs_space, action_space):
+    policy "gaussian": a diagonal Normal, its samples clipped to the action box by the env step (the paper's PPO);
+    "beta": a Beta(alpha, beta) per action dimension on u in (0, 1), action = low + u * (high - low): every sample
+    and the mean lie in the box (alpha, beta >= 1: unimodal)."""
+
+    def __init__(self, obs_space, action_space, policy="gaussian"):
         super().__init__()
         in_dim, act_dim = obs_space["state"].shape[0] + obs_space["params"].shape[0], action_space.shape[0]
+        self.policy = policy
         self.critic = nn.Sequential(
             layer_init(nn.Linear(in_dim, 64)),
             nn.Tanh(),
@@ -150,20 +161,29 @@ class MLPAgent(nn.Module):
             nn.Tanh(),
             layer_init(nn.Linear(64, 1), std=1.0),
         )
-        self.actor_mean = nn.Sequential(
+        self.actor_mean = nn.Sequential(  # gaussian: the mean; beta: the (alpha, beta) logits
             layer_init(nn.Linear(in_dim, 64)),
             nn.Tanh(),
             layer_init(nn.Linear(64, 64)),
             nn.Tanh(),
-            layer_init(nn.Linear(64, act_dim), std=0.01),
+            layer_init(nn.Linear(64, act_dim * (2 if policy == "beta" else 1)), std=0.01),
         )
-        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+        if policy == "beta":
+            self.register_buffer("act_low", torch.as_tensor(action_space.low, dtype=torch.float32))
+            self.register_buffer("act_width", torch.as_tensor(action_space.high - action_space.low, dtype=torch.float32))
+        else:
+            self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
 
     def get_value(self, x, psi):
         return self.critic(torch.cat([x, psi], 1))
 
     def get_action_and_value(self, x, psi, action=None):
         h = torch.cat([x, psi], 1)
+        if self.policy == "beta":
+            probs = Beta(*(nn.functional.softplus(self.actor_mean(h)) + 1.0).chunk(2, 1), validate_args=False)
+            u = probs.sample() if action is None else (action - self.act_low) / self.act_width
+            u = u.clamp(BETA_EPS, 1 - BETA_EPS)  # a float32 sample may round to 0 or 1, where log_prob is infinite
+            return self.act_low + u * self.act_width, probs.log_prob(u).sum(1), probs.entropy().sum(1), self.critic(h)
         action_mean = self.actor_mean(h)
         # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
         probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
@@ -173,16 +193,24 @@ class MLPAgent(nn.Module):
 
     def act(self, x, psi):
         """The deterministic policy (mean action) used in evaluation."""
-        return self.actor_mean(torch.cat([x, psi], 1))
+        out = self.actor_mean(torch.cat([x, psi], 1))
+        if self.policy == "beta":
+            alpha, beta = (nn.functional.softplus(out) + 1.0).chunk(2, 1)
+            return self.act_low + alpha / (alpha + beta) * self.act_width
+        return out
 
 
 class CNNAgent(nn.Module):
     """Multi-input actor-critic (paper §4.1 and Appendix A): a Nature CNN on the image and a small MLP on psi,
-    concatenated, then actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi."""
+    concatenated, then actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi.
 
-    def __init__(self, obs_space, action_space, bf16=False):
+    policy "gaussian": a diagonal Normal, its samples clipped to the action box by the env step (the paper's PPO);
+    "beta": a Beta(alpha, beta) per action dimension on u in (0, 1), action = low + u * (high - low): every sample
+    and the mean lie in the box (alpha, beta >= 1: unimodal)."""
+
+    def __init__(self, obs_space, action_space, bf16=False, policy="gaussian"):
         super().__init__()
-        self.bf16 = bf16
+        self.bf16, self.policy = bf16, policy
         h, w, c = obs_space["image"].shape
         psi_dim, act_dim = obs_space["params"].shape[0], action_space.shape[0]
         self.cnn = nn.Sequential(
@@ -199,9 +227,14 @@ class CNNAgent(nn.Module):
         self.cnn.append(layer_init(nn.Linear(n_flat, 512)))
         self.cnn.append(nn.ReLU())
         self.psi_mlp = nn.Sequential(layer_init(nn.Linear(psi_dim, 64)), nn.Tanh(), layer_init(nn.Linear(64, 64)), nn.Tanh())
-        self.actor_mean = layer_init(nn.Linear(512 + 64, act_dim), std=0.01)
+        out = act_dim * (2 if policy == "beta" else 1)  # gaussian: the mean; beta: the (alpha, beta) logits
+        self.actor_mean = layer_init(nn.Linear(512 + 64, out), std=0.01)
         self.critic = layer_init(nn.Linear(512 + 64, 1), std=1.0)
-        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+        if policy == "beta":
+            self.register_buffer("act_low", torch.as_tensor(action_space.low, dtype=torch.float32))
+            self.register_buffer("act_width", torch.as_tensor(action_space.high - action_space.low, dtype=torch.float32))
+        else:
+            self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
 
     def features(self, x, psi):
         """x: uint8 images (N, 96, 96, 3), scaled to [0, 1] here so that the buffer stays uint8. With bf16 the CNN
@@ -215,6 +248,11 @@ class CNNAgent(nn.Module):
 
     def get_action_and_value(self, x, psi, action=None):
         h = self.features(x, psi)
+        if self.policy == "beta":
+            probs = Beta(*(nn.functional.softplus(self.actor_mean(h)) + 1.0).chunk(2, 1), validate_args=False)
+            u = probs.sample() if action is None else (action - self.act_low) / self.act_width
+            u = u.clamp(BETA_EPS, 1 - BETA_EPS)  # a float32 sample may round to 0 or 1, where log_prob is infinite
+            return self.act_low + u * self.act_width, probs.log_prob(u).sum(1), probs.entropy().sum(1), self.critic(h)
         action_mean = self.actor_mean(h)
         # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
         probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
@@ -224,14 +262,18 @@ class CNNAgent(nn.Module):
 
     def act(self, x, psi):
         """The deterministic policy (mean action) used in evaluation."""
-        return self.actor_mean(self.features(x, psi))
+        out = self.actor_mean(self.features(x, psi))
+        if self.policy == "beta":
+            alpha, beta = (nn.functional.softplus(out) + 1.0).chunk(2, 1)
+            return self.act_low + alpha / (alpha + beta) * self.act_width
+        return out
 
 
 def make_agent(args, obs_space, action_space):
     """The walker's MLP or CarRacing's multi-input CNN, as in reparam_ppo_walker.py / reparam_ppo_carracing.py."""
     if args.env == "carracing":
-        return CNNAgent(obs_space, action_space, bf16=args.bf16)
-    return MLPAgent(obs_space, action_space)
+        return CNNAgent(obs_space, action_space, bf16=args.bf16, policy=args.policy)
+    return MLPAgent(obs_space, action_space, policy=args.policy)
 
 
 # === the curriculum: none, Vanilla (paper baseline "Vanilla Policy") ===

@@ -49,6 +49,20 @@ def test_value_gradient_in_psi_is_finite_and_nonzero(rc):
     assert torch.isfinite(g).all() and (g.abs() > 0).all()
 
 
+def test_beta_policy_stays_in_the_action_box(rc):
+    env = envs.CarRacingObstacles()
+    low, high = torch.as_tensor(env.action_space.low), torch.as_tensor(env.action_space.high)  # steer, gas, brake
+    torch.manual_seed(0)
+    agent = rc.Agent(env.observation_space, env.action_space, policy="beta")
+    x = torch.randint(0, 256, (64, 96, 96, 3), dtype=torch.uint8)
+    psi = torch.tensor([[0.4, 0.08]] * 64)
+    action, logprob, _, _ = agent.get_action_and_value(x, psi)
+    assert (action >= low).all() and (action <= high).all() and torch.isfinite(logprob).all()
+    mean = agent.act(x, psi)
+    assert (mean >= low).all() and (mean <= high).all()
+    torch.testing.assert_close(agent.get_action_and_value(x, psi, action)[1], logprob)
+
+
 def test_curriculum_defaults_are_the_papers(rc):
     args = rc.Args()
     assert args.learning_rate == 5e-4 and args.curriculum_lr == 2e-4 and args.curriculum_lr_ratio == (1.0, 8.0)

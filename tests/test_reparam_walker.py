@@ -226,6 +226,26 @@ def test_curriculum_state_round_trip(rp, rule):
     np.testing.assert_array_equal(other.psi_t, cur.psi_t)
 
 
+def test_beta_policy_stays_in_the_action_box(rp):
+    env = envs.BipedalWalkerTerrain()
+    low, high = torch.as_tensor(env.action_space.low), torch.as_tensor(env.action_space.high)
+    torch.manual_seed(0)
+    agent = rp.Agent(env.observation_space, env.action_space, policy="beta")
+    x, psi = torch.randn(4096, 24) * 3, torch.tensor([[2.5, 0.1, 0.005]] * 4096)
+    action, logprob, entropy, value = agent.get_action_and_value(x, psi)
+    assert action.shape == (4096, 4) and torch.isfinite(logprob).all() and torch.isfinite(entropy).all()
+    assert (action >= low).all() and (action <= high).all() and action.std(0).min() > 0.2  # a spread, inside the box
+    _, again, _, _ = agent.get_action_and_value(x, psi, action)  # the update's log-prob of the stored action
+    torch.testing.assert_close(again, logprob)
+    alpha, beta = (torch.nn.functional.softplus(agent.actor_mean(torch.cat([x, psi], 1))) + 1).chunk(2, 1)
+    torch.testing.assert_close(agent.act(x, psi), low + alpha / (alpha + beta) * (high - low))  # the Beta's mean
+    with torch.no_grad():
+        agent.actor_mean[-1].bias.fill_(30.0)  # a very confident policy: samples at the box's edge stay finite
+    _, logprob, _, _ = agent.get_action_and_value(x, psi)
+    assert torch.isfinite(logprob).all()
+    assert "actor_logstd" not in dict(agent.named_parameters())
+
+
 def test_agent_value_is_differentiable_in_psi(rp):
     agent = walker_agent(rp)
     x, psi = torch.randn(8, 24), torch.tensor([[2.5, 0.1, 0.005]] * 8, requires_grad=True)
@@ -238,7 +258,11 @@ def test_agent_value_is_differentiable_in_psi(rp):
 # -- end to end -----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "extra, method",
-    [([], "reparam"), (["--beta", "1.0", "--capture-video"], "reparam-m"), (["--bidirectional", "--async-envs"], "reparam-a")],
+    [
+        ([], "reparam"),
+        (["--beta", "1.0", "--capture-video"], "reparam-m"),
+        (["--bidirectional", "--async-envs", "--policy", "beta"], "reparam-a"),
+    ],
 )
 def test_smoke(tmp_path, extra, method):
     run([*SMOKE, *extra], tmp_path, "run")
