@@ -26,7 +26,7 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
 
 Several RUNS_DIRs may be given (e.g. ``results/walker results/walker_normalized``). A run trained with a
 variant of its method's defaults is a method of its own: ``--bound-rule normalized`` makes ``reparam`` the method
-``reparam+normalized`` ("Reparam (normalized)"), ``--beta-pull`` adds ``+pull``; such a row sits after its base
+``reparam+normalized`` ("Reparam (normalized)"), ``--beta-pull`` adds ``+pull``, ``--policy beta`` ``+beta``; such a row sits after its base
 method's, and its "paper" cells are its base method's (the paper's claim about the method). ``--methods`` takes
 these names too.
 
@@ -129,7 +129,7 @@ PAPER = {
 
 
 # -- reading ----------------------------------------------------------------------------------------------------
-VARIANTS = {"normalized": "normalized", "pull": "beta pull"}  # a method's variant -> its label's words
+VARIANTS = {"normalized": "normalized", "pull": "beta pull", "beta": "Beta policy"}  # a variant -> its label's words
 
 
 def canonical_method(name: str) -> str:
@@ -140,6 +140,7 @@ def run_method(r: dict) -> str:
     """The grid's method of a results.json: its method, with ``+normalized`` / ``+pull`` for those variants."""
     args = r.get("args") or {}
     suffix = "+normalized" * (args.get("bound_rule") == "normalized") + "+pull" * bool(args.get("beta_pull"))
+    suffix += "+beta" * (args.get("policy") == "beta")
     return canonical_method(r["method"]) + suffix
 
 
