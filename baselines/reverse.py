@@ -107,6 +107,8 @@ class Args:
     """the target KL divergence threshold"""
     policy: Literal["gaussian", "beta"] = "gaussian"
     """the action distribution: gaussian (clipped to the action box, the paper's PPO) or beta (on the box)"""
+    norm_reward: bool = False
+    """if toggled, rewards are divided by the running std of the discounted return (SB3's VecNormalize)"""
     bf16: bool = False
     """if toggled, the Nature CNN runs in bfloat16 (autocast; weights and optimizer state stay fp32; docs/performance.md)"""
 
@@ -526,6 +528,7 @@ def main(args):
     rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)
     dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    reward_scale = envs.RewardScale(args.num_envs, args.gamma, args.norm_reward)  # off: the rewards as they are
 
     # TRY NOT TO MODIFY: start the game (or rebuild it exactly from the checkpoint)
     global_step, start_iteration, progress = 0, 1, {"eval_curve": [], "curriculum_curve": [], "best": None, "train_time": 0.0}
@@ -537,6 +540,7 @@ def main(args):
         next_obs = envs.restore_checkpoint(ckpt, **models, device=device)
         global_step, start_iteration, progress = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["progress"]
         queued = np.array(ckpt["queued"])
+        reward_scale.load_state_dict(ckpt.get("reward_scale"))
     episode_x0 = [next_obs[obs_key][i].copy() for i in range(args.num_envs)] if ckpt is None else ckpt["episode_x0"]
     next_done = torch.zeros(args.num_envs).to(device)
     # the phase totals live in progress, so last.pt keeps them and a resumed run goes on adding to them
@@ -573,6 +577,7 @@ def main(args):
             next_obs, reward, terminations, truncations, infos = vec.step(np.clip(action.cpu().numpy(), act_low, act_high))
             timer.lap("env")
             next_done_np = np.logical_or(terminations, truncations)
+            reward = reward_scale(reward, next_done_np)  # before the bootstrap: V is in the scaled units
             reward = bootstrap_truncations(reward, terminations, truncations, infos, agent, args.gamma, obs_key, device)
             rewards[step] = torch.as_tensor(reward, device=device).view(-1)
             next_done = torch.as_tensor(next_done_np, dtype=torch.float32, device=device)
@@ -695,7 +700,7 @@ def main(args):
         progress["train_time"] = train_time_before + time.time() - start_time
         if iteration % args.checkpoint_freq == 0 or is_last or stop_requested:
             loop = {"global_step": global_step, "iteration": iteration, "progress": progress, "queued": queued.tolist()}
-            loop["eval_pending"] = eval_pending
+            loop.update(eval_pending=eval_pending, reward_scale=reward_scale.state_dict())
             envs.save_checkpoint(os.path.join(run_dir, "last.pt"), args=args, **models, **loop, episode_x0=episode_x0)
         if stop_requested:  # at the last update too: the final test is then the resumed run's
             print(f"stopped at step {global_step}; continue with --resume {os.path.join(run_dir, 'last.pt')}", file=sys.stderr)

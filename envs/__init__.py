@@ -26,6 +26,7 @@ from envs.replay import EpisodeReplay
 from envs.results import ResultsError, git_commit, read_results, write_results
 from envs.training import (
     PhaseTimer,
+    RewardScale,
     check_args,
     default_signals,
     evaluate_during_training,
@@ -48,5 +49,5 @@ __all__ += ["ResultsError", "aggregate", "eval_set", "evaluate", "git_commit", "
 __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agent", "evaluate_during_training"]
 __all__ += ["record_gif", "final_test", "resume_args", "EvaluationStopped"]
 __all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint"]
-__all__ += ["PhaseTimer", "UsageError", "check_args", "default_signals", "open_run", "print_progress"]
+__all__ += ["PhaseTimer", "RewardScale", "UsageError", "check_args", "default_signals", "open_run", "print_progress"]
 __all__ += ["leave_signals_to_parent", "machine", "note_machine", "stop_on_signals"]

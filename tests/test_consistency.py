@@ -29,7 +29,7 @@ SHARED_FIELDS = (
     *("exp_name", "seed", "torch_deterministic", "cuda", "capture_video", "runs_dir", "run_name", "resume"),
     *("total_timesteps", "num_envs", "num_steps", "anneal_lr", "gamma", "gae_lambda", "num_minibatches"),
     *("update_epochs", "norm_adv", "clip_coef", "clip_vloss", "ent_coef", "vf_coef", "max_grad_norm", "target_kl"),
-    "policy",
+    *("policy", "norm_reward"),
     *("eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq", "batch_size", "num_iterations"),
 )
 SAME_DEFAULT_FIELDS = ("max_episode_steps",)  # same annotation and default; the docstring names the env's time limit

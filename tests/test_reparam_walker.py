@@ -288,7 +288,7 @@ def test_same_seed_same_result(tmp_path):
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path):
-    args = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1", "--bound-rule", "normalized"]
+    args = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1", "--bound-rule", "normalized", "--norm-reward"]
     run(args, tmp_path, "whole")
     last = kill_after_first_checkpoint(SCRIPT, args, tmp_path, "killed")
     saved = torch.load(last, weights_only=False)
@@ -335,6 +335,27 @@ def test_resume_without_best_pt_is_a_clear_error_before_training(tmp_path):
     assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
     assert "the run's best.pt (step " in out.stderr and f"is not beside it in {tmp_path / 'run'}" in out.stderr
     assert not (tmp_path / "run" / "results.json").exists()
+
+
+def test_reward_scale_divides_by_the_running_std_of_the_discounted_return():
+    off = envs.RewardScale(2, 0.9, enabled=False)
+    r = np.array([1.0, -2.0])
+    assert off(r, np.array([False, False])) is r
+    scale, history, returns = envs.RewardScale(2, 0.9, enabled=True), [], np.zeros(2)
+    rng = np.random.default_rng(0)
+    for t in range(400):
+        reward, done = rng.normal(1.0, 2.0, 2), rng.random(2) < 0.05
+        returns = returns * 0.9 + reward
+        history += list(returns)
+        scaled = scale(reward, done)
+        np.testing.assert_allclose(scaled, np.clip(reward / np.sqrt(np.var(history) + 1e-8), -10, 10), rtol=1e-3)
+        returns[done] = 0.0
+    assert np.var(history) > 4  # the scale is far from 1: the test would see a missing division
+    other = envs.RewardScale(2, 0.9, enabled=True)
+    other.load_state_dict(scale.state_dict())  # as last.pt restores it
+    x = np.array([5.0, -3.0])
+    np.testing.assert_array_equal(other(x, np.array([True, False])), scale(x, np.array([True, False])))
+    assert envs.RewardScale(1, 0.9, True, clip=10.0)(np.array([1e6]), np.array([False]))[0] == 10.0
 
 
 def test_phase_timer_adds_to_a_resumed_runs_totals():
