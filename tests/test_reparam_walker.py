@@ -396,7 +396,7 @@ def test_a_second_trainer_on_a_run_directory_is_refused(tmp_path):
     finally:
         first.kill()
         first.wait()
-    run(SMOKE, tmp_path, "run")  # a killed trainer holds no lock
+    envs.training.lock_run_dir(str(tmp_path / "run"))  # a killed trainer holds no lock (this process takes it now)
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
