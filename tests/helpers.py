@@ -59,3 +59,43 @@ def check_run(run_dir: Path, env_name: str, method: str, eval_steps: list[int], 
         if bounds:
             assert len(bounds) == sp.dim and np.all(sp.low <= bounds) and np.all(bounds <= sp.high)
     return results
+
+
+# -- the bound rules on a toy critic (tests/test_reparam_walker.py, tests/test_baselines.py) -----------------------
+class ToyCritic:
+    """V(x, psi) = scale * sum_j w_j sin(3 u_j + x_j), u = (psi - low) / width: its gradient's sign varies with x, u."""
+
+    def __init__(self, low, width, scale=1.0):
+        import torch
+
+        self.low, self.width, self.scale = torch.tensor(low), torch.tensor(width), scale
+        self.w = torch.tensor([-2.0, 0.7, -0.05])
+
+    def get_value(self, x, psi):
+        import torch
+
+        u = (psi - self.low) / self.width
+        return self.scale * (self.w * torch.sin(3 * u + x[:, :3])).sum(1, keepdim=True)
+
+
+def u_trajectory(curriculum, width_factor=1.0, value_scale=1.0, updates=60):
+    """A walker curriculum's bound in [0, 1] coordinates after each of ``updates`` updates on ToyCritic, with f's
+    range widened ``width_factor`` times (its bound and, for Frontier, its window with it)."""
+    import torch
+
+    cur = curriculum
+    width = cur.psi_max - cur.psi_min
+    u0 = (cur.psi_t - cur.psi_min) / width
+    scale = np.array([width_factor, 1.0, 1.0])
+    width = width * scale
+    cur.psi_max = cur.psi_min + width
+    cur.psi_t = cur.psi_prev = cur.psi_min + u0 * width
+    if hasattr(cur, "delta"):
+        cur.delta = cur.delta * scale
+    critic = ToyCritic(cur.psi_min.astype(np.float32), width.astype(np.float32), value_scale)
+    x = torch.randn(1000, 24, generator=torch.Generator().manual_seed(0))
+    out = []
+    for it in range(1, updates + 1):
+        cur.update(critic, x, None, it, updates)
+        out.append((cur.psi_t - cur.psi_min) / width)
+    return np.array(out)

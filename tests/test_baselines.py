@@ -5,6 +5,7 @@ import os
 import shutil
 import sys
 
+import helpers
 import numpy as np
 import pytest
 import torch
@@ -249,37 +250,8 @@ def test_reverse_bound_only_moves_down(bl):
 
 
 # -- the normalized bound rule (as Reparam's: tests/test_reparam_walker.py) -----------------------------------
-class ToyCritic:
-    """V(x, psi) = scale * sum_j w_j sin(3 u_j + x_j), u = (psi - low) / width: its gradient's sign varies with x, u."""
-
-    def __init__(self, low, width, scale=1.0):
-        self.low, self.width, self.scale = torch.tensor(low), torch.tensor(width), scale
-        self.w = torch.tensor([-2.0, 0.7, -0.05])
-
-    def get_value(self, x, psi):
-        u = (psi - self.low) / self.width
-        return self.scale * (self.w * torch.sin(3 * u + x[:, :3])).sum(1, keepdim=True)
-
-
-def u_trajectory(m, rule, width_factor=1.0, value_scale=1.0, updates=60, **kw):
-    """The walker bound in [0, 1] coordinates after each update on ToyCritic, f's range widened `width_factor` times
-    (its bound and, for Frontier, its window with it)."""
-    cur = m.Curriculum(m.Args(env="walker", seed=0, bound_rule=rule, **kw))
-    width = cur.psi_max - cur.psi_min
-    u0 = (cur.psi_t - cur.psi_min) / width
-    scale = np.array([width_factor, 1.0, 1.0])
-    width = width * scale
-    cur.psi_max = cur.psi_min + width
-    cur.psi_t = cur.psi_prev = cur.psi_min + u0 * width
-    if hasattr(cur, "delta"):
-        cur.delta = cur.delta * scale
-    critic = ToyCritic(cur.psi_min.astype(np.float32), width.astype(np.float32), value_scale)
-    x = torch.randn(1000, 24, generator=torch.Generator().manual_seed(0))
-    out = []
-    for it in range(1, updates + 1):
-        cur.update(critic, x, None, it, updates)
-        out.append((cur.psi_t - cur.psi_min) / width)
-    return np.array(out)
+def u_trajectory(m, rule, width_factor=1.0, value_scale=1.0, **kw):
+    return helpers.u_trajectory(m.Curriculum(m.Args(env="walker", seed=0, bound_rule=rule, **kw)), width_factor, value_scale)
 
 
 @pytest.mark.parametrize("name", ["frontier", "reverse"])

@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 
+import helpers
 import numpy as np
 import pytest
 import torch
@@ -103,35 +104,8 @@ def test_bidirectional_may_lower_and_bounds_are_clipped(rp):
 
 
 # -- the normalized bound rule ---------------------------------------------------------------------------------
-class ToyCritic:
-    """V(x, psi) = sum_j w_j sin(3 u_j + x_j) with u = (psi - low) / width: its gradient's sign varies with x and u."""
-
-    def __init__(self, low, width, scale=1.0):
-        self.low, self.width, self.scale = torch.tensor(low), torch.tensor(width), scale
-        self.w = torch.tensor([-2.0, 0.7, -0.05])
-
-    def get_value(self, x, psi):
-        u = (psi - self.low) / self.width
-        return self.scale * (self.w * torch.sin(3 * u + x[:, :3])).sum(1, keepdim=True)
-
-
-def u_trajectory(rp, rule, width_factor=1.0, value_scale=1.0, updates=60, **kw):
-    """The bound in [0, 1] coordinates after each of `updates` updates on ToyCritic, the walker's range for f widened
-    `width_factor` times (psi_max and psi_0 with it)."""
-    cur = rp.Curriculum(rp.Args(seed=0, bound_rule=rule, **kw))
-    cur.psi_max = cur.psi_max.copy()
-    width = cur.psi_max - cur.psi_min
-    width[0] *= width_factor
-    u0 = (cur.psi_t - cur.psi_min) / (cur.psi_max - cur.psi_min)
-    cur.psi_max = cur.psi_min + width
-    cur.psi_t = cur.psi_prev = cur.psi_min + u0 * width
-    critic = ToyCritic(cur.psi_min.astype(np.float32), width.astype(np.float32), value_scale)
-    x = torch.randn(1000, 24, generator=torch.Generator().manual_seed(0))
-    out = []
-    for it in range(1, updates + 1):
-        cur.update(critic, x, None, it, updates)
-        out.append((cur.psi_t - cur.psi_min) / width)
-    return np.array(out)
+def u_trajectory(rp, rule, width_factor=1.0, value_scale=1.0, **kw):
+    return helpers.u_trajectory(rp.Curriculum(rp.Args(seed=0, bound_rule=rule, **kw)), width_factor, value_scale)
 
 
 def test_normalized_rule_does_not_depend_on_units_or_the_scale_of_v(rp):
