@@ -573,7 +573,9 @@ def main(args):
     stop_requested = envs.stop_on_signals()  # Ctrl-C or SIGTERM: finish the update, write last.pt, stop
     run_log = {"progress": progress, "run_dir": run_dir, "writer": writer, "args": args}  # for evaluation and the test
     if ckpt is not None and ckpt.get("eval_pending"):  # the run stopped before this step's E_eval: run it now
+        timer.lap()
         envs.evaluate_during_training(agent, args.env, eval_pairs, step=global_step, **run_log, **eval_kwargs)
+        timer.lap("eval")
 
     for iteration in range(start_iteration, args.num_iterations + 1):
         # Annealing the rate if instructed to do so.
@@ -714,9 +716,8 @@ def main(args):
         eval_pending = False
         if global_step // args.eval_freq > (global_step - args.batch_size) // args.eval_freq or is_last:
             timer.lap()
-            stop = lambda: bool(stop_requested)  # noqa: E731
             done = envs.evaluate_during_training(
-                agent, args.env, eval_pairs, step=global_step, stop=stop, **run_log, **eval_kwargs
+                agent, args.env, eval_pairs, step=global_step, stop=lambda: bool(stop_requested), **run_log, **eval_kwargs
             )
             eval_pending = not done
             timer.lap("eval")

@@ -54,16 +54,14 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def save_atomic(obj, path) -> None:
-    """torch.save to a temp file in the same directory, fsync it, rename it over ``path`` and fsync the directory:
+def write_atomic(path, write) -> None:
+    """``write(f)`` into a temp file in the same directory, fsync it, rename it over ``path`` and fsync the directory:
     neither a crash of the process nor one of the node leaves an empty or half-written file, and a failed write
     leaves no temp file behind (the previous file stays as it was)."""
-    import torch  # lazily: the environments themselves do not need torch
-
-    tmp = f"{path}.tmp{os.getpid()}"
+    tmp = f"{path}.tmp{os.getpid()}"  # open(), not mkstemp: the umask's mode (0644), not 0600
     try:
         with open(tmp, "wb") as f:
-            torch.save(obj, f)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -72,6 +70,13 @@ def save_atomic(obj, path) -> None:
             os.unlink(tmp)
         raise
     fsync_dir(os.path.dirname(os.path.abspath(path)))
+
+
+def save_atomic(obj, path) -> None:
+    """torch.save ``obj`` to ``path`` with :func:`write_atomic` (checkpoints)."""
+    import torch  # lazily: the environments themselves do not need torch
+
+    write_atomic(path, lambda f: torch.save(obj, f))
 
 
 def fsync_dir(directory) -> None:

@@ -9,7 +9,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from envs.base import fsync_dir, plain
+from envs.base import plain, write_atomic
 
 SCHEMA_VERSION = 1
 
@@ -99,17 +99,7 @@ def write_results(
     }
     text = json.dumps(data, indent=1)  # serialise before touching the file: a failure leaves the old one intact
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"  # open(), not mkstemp: the umask's mode (0644), not 0600
-    try:
-        with open(tmp, "w") as f:
-            f.write(text + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)  # the rename itself on disk
+    write_atomic(path, lambda f: f.write((text + "\n").encode()))
     return path
 
 
