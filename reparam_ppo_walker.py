@@ -20,25 +20,13 @@ import envs
 
 
 @dataclass
-class Args:
+class Args(envs.RunArgs):  # with the run's and the evaluation protocol's arguments
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment"""
     seed: int = 1
     """seed of the experiment"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = False
-    """if toggled, cuda will be used when available"""
     torch_threads: int = 1
     """torch CPU threads (docs/performance.md)"""
-    capture_video: bool = False
-    """if toggled, the first E_eval episode of every evaluation is saved as a GIF under `runs/{run_name}/videos`"""
-    runs_dir: str = "runs"
-    """directory of the runs (TensorBoard events, checkpoints, results.json)"""
-    run_name: Optional[str] = None
-    """name of the run directory (default: `{env}__{method}__{seed}__{timestamp}`)"""
-    resume: Optional[str] = None
-    """continue the run saved in this `last.pt` with its saved arguments (and --total-timesteps where given)"""
 
     # Algorithm specific arguments
     env: Literal["walker"] = "walker"
@@ -108,18 +96,6 @@ class Args:
     """alpha_t = 1 + curriculum_anneal * t / T anneals the curriculum lr (the paper does not give alpha_t)"""
     init_bound: Optional[tuple[float, ...]] = None
     """initial upper bound psi_0 (default: the paper's (2.1, 0.02, 0.001))"""
-
-    # Evaluation and bookkeeping
-    eval_freq: int = 10_000
-    """evaluate on E_eval every this many steps (and at the end)"""
-    eval_episodes: int = 10
-    """the number of E_eval pairs per evaluation (the first k of envs.eval_set)"""
-    test_episodes: int = 500
-    """the number of E_test pairs of the final test of best.pt (the first k of envs.test_set)"""
-    eval_envs: int = 4
-    """the number of parallel envs in evaluation and test"""
-    checkpoint_freq: int = 10
-    """write last.pt every this many updates"""
 
     # to be filled in runtime
     batch_size: int = 0
@@ -224,31 +200,9 @@ class Agent(nn.Module):
         return out
 
 
-def make_agent(args, obs_space, action_space):
-    return Agent(obs_space, action_space, policy=args.policy)
-
-
 # psi = (f, rho, s): psi_min = (2.0, 0.0, 0.0), psi_max = (3.0, 0.2, 0.01), psi_0 = (2.1, 0.02, 0.001) (paper §4.1 and
 # table 4; envs/params.py). f's range is 100 times s's: in raw units the paper's step moves s 10^4 times as fast.
 # === the curriculum: Reparam (paper §4.2 "Curriculum Critic", Algorithm 1 lines 5-8) ===
-def method_name(args):
-    return "reparam-a" if args.bidirectional else "reparam-m" if args.beta > 0 else "reparam"
-
-
-def curriculum_checks(args, batch_size):
-    """(message, ok, value) for the curriculum's arguments; `check_args` reports the first failure."""
-    space, ratio = envs.param_space(args.env), args.curriculum_lr_ratio
-    if args.init_bound is not None:
-        space.validate_in_range(args.init_bound, what="--init-bound")
-    return [
-        ("--curriculum_lr must be > 0", args.curriculum_lr > 0, args.curriculum_lr),
-        ("--beta must be >= 0", args.beta >= 0, args.beta),
-        ("--curriculum_anneal must be >= 0", args.curriculum_anneal >= 0, args.curriculum_anneal),
-        (f"--n_critic_samples must be in [1, {batch_size}]", 0 < args.n_critic_samples <= batch_size, args.n_critic_samples),
-        (f"--curriculum_lr_ratio needs {space.dim} values >= 0", len(ratio) == space.dim and min(ratio) >= 0, ratio),
-    ]
-
-
 def reparam_gradient(value_fn, x, z, psi_t, psi_prev, psi_min, beta):
     """L = 1/n sum_i (V(x_i, psi_i) - beta ||psi_i - psi_i_prev||^2) and g = dL/dpsi_t by autograd.
 
@@ -305,10 +259,7 @@ class Curriculum:
     def sample(self, k):
         return self.psi_min + self.rng.random((k, len(self.psi_t))) * (self.psi_t - self.psi_min)
 
-    def record_episode(self, psi, episodic_return, discounted_return, x0):
-        pass  # Reparam adapts from the value function only
-
-    def update(self, agent, b_x, b_psi, iteration, num_iterations):
+    def update(self, agent, b_x, iteration, num_iterations):
         idx = torch.as_tensor(self.rng.choice(len(b_x), size=self.n, replace=False))
         z = torch.as_tensor(self.rng.random((self.n, len(self.psi_t))), dtype=torch.float32, device=b_x.device)
         as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=b_x.device)  # noqa: E731
@@ -370,6 +321,24 @@ class Curriculum:
         self.updates = state.get("updates", 0)
 
 
+def method_name(args):
+    return "reparam-a" if args.bidirectional else "reparam-m" if args.beta > 0 else "reparam"
+
+
+def curriculum_checks(args, batch_size):
+    """(message, ok, value) for the curriculum's arguments; `check_args` reports the first failure."""
+    space, ratio = envs.param_space(args.env), args.curriculum_lr_ratio
+    if args.init_bound is not None:
+        space.validate_in_range(args.init_bound, what="--init-bound")
+    return [
+        ("--curriculum_lr must be > 0", args.curriculum_lr > 0, args.curriculum_lr),
+        ("--beta must be >= 0", args.beta >= 0, args.beta),
+        ("--curriculum_anneal must be >= 0", args.curriculum_anneal >= 0, args.curriculum_anneal),
+        (f"--n_critic_samples must be in [1, {batch_size}]", 0 < args.n_critic_samples <= batch_size, args.n_critic_samples),
+        (f"--curriculum_lr_ratio needs {space.dim} values >= 0", len(ratio) == space.dim and min(ratio) >= 0, ratio),
+    ]
+
+
 # === shared block 2: identical in every training script (tests/test_consistency.py) ===
 def compute_gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
     """GAE(lambda) advantages and returns of a (num_steps, num_envs) rollout. dones[t] = 1 where obs t began a new
@@ -402,6 +371,68 @@ def bootstrap_truncations(reward, terminations, truncations, infos, agent, gamma
     return reward
 
 
+def ppo_update(agent, optimizer, batch, args):
+    """The PPO update (clipped surrogate, value loss, entropy bonus) of K epochs of minibatches on one flattened batch;
+    returns the diagnostics of its last minibatch, the clip fraction over all of them and the critic's explained variance."""
+    b_x, b_psi, b_actions, b_logprobs, b_advantages, b_returns, b_values = batch
+    clipfracs = []
+    for epoch in range(args.update_epochs):
+        b_inds = torch.randperm(args.batch_size, device=b_x.device)
+        for mb_inds in torch.tensor_split(b_inds, args.num_minibatches):  # 1000 / 16: minibatches of 63 and 62
+            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_x[mb_inds], b_psi[mb_inds], b_actions[mb_inds])
+            logratio = newlogprob - b_logprobs[mb_inds]
+            ratio = logratio.exp()
+
+            with torch.no_grad():
+                # calculate approx_kl http://joschu.net/blog/kl-approx.html
+                old_approx_kl = (-logratio).mean()
+                approx_kl = ((ratio - 1) - logratio).mean()
+                clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
+
+            mb_advantages = b_advantages[mb_inds]
+            if args.norm_adv:
+                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+            # Policy loss
+            pg_loss1 = -mb_advantages * ratio
+            pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+            pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+
+            # Value loss
+            newvalue = newvalue.view(-1)
+            if args.clip_vloss:
+                v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
+                v_clipped = b_values[mb_inds] + torch.clamp(newvalue - b_values[mb_inds], -args.clip_coef, args.clip_coef)
+                v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
+                v_loss = torch.max(v_loss_unclipped, v_loss_clipped).mean()
+            else:  # the plain MSE, as SB3 (whose defaults these are); CleanRL halves it
+                v_loss = ((newvalue - b_returns[mb_inds]) ** 2).mean()
+
+            entropy_loss = entropy.mean()
+            loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+
+            optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            optimizer.step()
+
+        if args.target_kl is not None and approx_kl > args.target_kl:
+            break
+
+    if not all(torch.isfinite(v).all() for v in (loss, b_values, *agent.parameters())):
+        raise FloatingPointError("non-finite loss, values or weights after the update")
+    y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+    var_y = np.var(y_true)
+    explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+    losses = {"value_loss": v_loss.item(), "policy_loss": pg_loss.item(), "entropy": entropy_loss.item()}
+    losses.update(approx_kl=approx_kl.item(), old_approx_kl=old_approx_kl.item(), clipfrac=np.mean(clipfracs))
+    return {**losses, "explained_variance": explained_var}
+
+
+# === end of shared block 2 ===
+
+
+# === shared block 3: identical in every baseline; Reparam's main lacks its episode feedback (tests/test_consistency.py) ===
 def main(args):
     # run setup (a resumed run continues in its own directory with its own arguments)
     args, ckpt = envs.resume_args(args, Args)
@@ -427,7 +458,7 @@ def main(args):
     assert isinstance(vec.single_action_space, gym.spaces.Box), "only continuous action space is supported"
     x_space, psi_space = vec.single_observation_space[obs_key], vec.single_observation_space["params"]
 
-    agent = make_agent(args, vec.single_observation_space, vec.single_action_space).to(device)
+    agent = Agent(vec.single_observation_space, vec.single_action_space, policy=args.policy).to(device)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: ~20% faster steps
     curriculum = Curriculum(args)
     models = {"agent": agent, "optimizer": optimizer, "curriculum": curriculum, "vec": vec}  # what last.pt holds
@@ -457,7 +488,6 @@ def main(args):
         global_step, start_iteration, progress = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["progress"]
         queued = np.array(ckpt["queued"])
         reward_scale.load_state_dict(ckpt.get("reward_scale"))
-    episode_x0 = [next_obs[obs_key][i].copy() for i in range(args.num_envs)] if ckpt is None else ckpt["episode_x0"]
     next_done = torch.zeros(args.num_envs).to(device)
     # the phase totals live in progress, so last.pt keeps them and a resumed run goes on adding to them
     timer = envs.PhaseTimer(["env", "inference", "update", "curriculum", "eval"], progress.setdefault("timers_s", {}))
@@ -505,9 +535,6 @@ def main(args):
                     ep_return, ep_length = float(final_info["episode"]["r"][i]), int(final_info["episode"]["l"][i])
                     writer.add_scalar("charts/episodic_return", ep_return, global_step)
                     writer.add_scalar("charts/episodic_length", ep_length, global_step)
-                    discounted = float(final_info["discounted_return"][i])  # SPRL compares it with V
-                    curriculum.record_episode(final_info["params"][i], ep_return, discounted, episode_x0[i])
-                    episode_x0[i] = next_obs[obs_key][i].copy()
                     progress["last_return"] = ep_return
                 queued[next_done_np] = curriculum.sample(int(next_done_np.sum()))
                 vec.set_attr("next_params", list(queued))
@@ -530,60 +557,14 @@ def main(args):
         b_values = values.reshape(-1)
 
         # Optimizing the policy and value network
-        clipfracs = []
-        for epoch in range(args.update_epochs):
-            b_inds = torch.randperm(args.batch_size, device=device)
-            for mb_inds in torch.tensor_split(b_inds, args.num_minibatches):  # 1000 / 16: minibatches of 63 and 62
-                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_x[mb_inds], b_psi[mb_inds], b_actions[mb_inds])
-                logratio = newlogprob - b_logprobs[mb_inds]
-                ratio = logratio.exp()
-
-                with torch.no_grad():
-                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
-                    old_approx_kl = (-logratio).mean()
-                    approx_kl = ((ratio - 1) - logratio).mean()
-                    clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
-
-                mb_advantages = b_advantages[mb_inds]
-                if args.norm_adv:
-                    mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
-
-                # Policy loss
-                pg_loss1 = -mb_advantages * ratio
-                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
-                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
-
-                # Value loss
-                newvalue = newvalue.view(-1)
-                if args.clip_vloss:
-                    v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
-                    v_clipped = b_values[mb_inds] + torch.clamp(newvalue - b_values[mb_inds], -args.clip_coef, args.clip_coef)
-                    v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
-                    v_loss = torch.max(v_loss_unclipped, v_loss_clipped).mean()
-                else:  # the plain MSE, as SB3 (whose defaults these are); CleanRL halves it
-                    v_loss = ((newvalue - b_returns[mb_inds]) ** 2).mean()
-
-                entropy_loss = entropy.mean()
-                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
-
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                optimizer.step()
-
-            if args.target_kl is not None and approx_kl > args.target_kl:
-                break
-
-        if not all(torch.isfinite(v).all() for v in (loss, b_values, *agent.parameters())):
-            msg = f"non-finite loss, values or weights after the update at step {global_step}"
-            raise FloatingPointError(f"{msg}; {envs.checkpoint_note(run_dir)}")
-        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
-        var_y = np.var(y_true)
-        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+        try:
+            losses = ppo_update(agent, optimizer, (b_x, b_psi, b_actions, b_logprobs, b_advantages, b_returns, b_values), args)
+        except FloatingPointError as e:  # the NaN guard: say which checkpoint holds the last good state
+            raise FloatingPointError(f"{e} at step {global_step}; {envs.checkpoint_note(run_dir)}") from None
         timer.lap("update")
 
         # CURRICULUM: move the curriculum with this batch, then give the envs' next episodes the new distribution
-        cur_log = curriculum.update(agent, b_x, b_psi, iteration, args.num_iterations)
+        cur_log = curriculum.update(agent, b_x, iteration, args.num_iterations)
         queued = curriculum.sample(args.num_envs)
         vec.set_attr("next_params", list(queued))
         summary = curriculum.summary()
@@ -594,9 +575,7 @@ def main(args):
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-        losses = {"value_loss": v_loss.item(), "policy_loss": pg_loss.item(), "entropy": entropy_loss.item()}
-        losses.update(approx_kl=approx_kl.item(), old_approx_kl=old_approx_kl.item(), clipfrac=np.mean(clipfracs))
-        for k, v in {**losses, "explained_variance": explained_var}.items():
+        for k, v in losses.items():
             writer.add_scalar(f"losses/{k}", v, global_step)
         elapsed = time.time() - start_time
         sps = int((global_step - start_step) / max(elapsed - timer.this_process("eval"), 1e-9))
@@ -618,7 +597,7 @@ def main(args):
         if iteration % args.checkpoint_freq == 0 or is_last or stop_requested:
             loop = {"global_step": global_step, "iteration": iteration, "progress": progress, "queued": queued.tolist()}
             loop.update(eval_pending=eval_pending, reward_scale=reward_scale.state_dict())
-            envs.save_checkpoint(os.path.join(run_dir, "last.pt"), args=args, **models, **loop, episode_x0=episode_x0)
+            envs.save_checkpoint(os.path.join(run_dir, "last.pt"), args=args, **models, **loop)
         if stop_requested:  # at the last update too: the final test is then the resumed run's
             print(f"stopped at step {global_step}; continue with --resume {os.path.join(run_dir, 'last.pt')}", file=sys.stderr)
             raise SystemExit(128 + stop_requested[0])
@@ -637,15 +616,5 @@ def main(args):
 
 
 if __name__ == "__main__":
-    cli_args = tyro.cli(Args)
-    script = os.path.basename(__file__)
-    try:
-        main(cli_args)
-    except envs.UsageError as e:
-        print(f"{script}: error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except FloatingPointError as e:  # the NaN guard: its message says which checkpoint holds the last good state
-        sys.exit(f"{script}: error: {e}")
-    except KeyboardInterrupt:  # a second Ctrl-C: last.pt is the last one written (every --checkpoint-freq updates)
-        sys.exit(f"{script}: interrupted; continue with --resume <run dir>/last.pt")
-# === end of shared block 2 ===
+    envs.run_script(main, tyro.cli(Args), os.path.basename(__file__))
+# === end of shared block 3 ===

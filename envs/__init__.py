@@ -10,15 +10,22 @@ One job per module, imports in one direction (``tests/test_envs_imports.py``): `
 durable writes; imports nothing else of the project) <- ``params`` <- the environments (``walker``,
 ``carracing``) and wrappers (``discounted``, ``replay``) <- ``protocol`` (E_eval/E_test, ``evaluate``,
 ``aggregate``) <- ``results`` (``results.json``) and ``checkpoints`` (``last.pt``, ``best.pt``, resume) <-
-``training`` (run bookkeeping: argument checks, signals, timers, the run directory, a run's evaluations and
-final test) <- this package, which re-exports what the scripts use.
+``training`` (run bookkeeping: the run's arguments and their checks, signals, timers, the run directory, a run's
+evaluations and final test, the command line) <- this package, which re-exports what the scripts use.
 """
 
 import gymnasium as gym
 
 from envs.base import ENV_IDS, OBS_KEYS, UsageError, leave_signals_to_parent, save_atomic
 from envs.carracing import CarRacingObstacles
-from envs.checkpoints import checkpoint_note, load_checkpoint, restore_checkpoint, resume_args, save_checkpoint
+from envs.checkpoints import (
+    checkpoint_note,
+    load_checkpoint,
+    restore_checkpoint,
+    resume_args,
+    save_checkpoint,
+    script_agent,
+)
 from envs.discounted import DiscountedReturn
 from envs.params import ParamSpace, param_space
 from envs.protocol import EvaluationStopped, aggregate, eval_set, evaluate, evaluate_agent, iqm, record_gif, test_set
@@ -27,6 +34,7 @@ from envs.results import ResultsError, git_commit, read_results, write_results
 from envs.training import (
     PhaseTimer,
     RewardScale,
+    RunArgs,
     check_args,
     default_signals,
     evaluate_during_training,
@@ -35,6 +43,7 @@ from envs.training import (
     note_machine,
     open_run,
     print_progress,
+    run_script,
     stop_on_signals,
 )
 from envs.walker import BipedalWalkerTerrain
@@ -48,6 +57,7 @@ __all__ = ["ENV_IDS", "OBS_KEYS", "BipedalWalkerTerrain", "CarRacingObstacles", 
 __all__ += ["ResultsError", "aggregate", "eval_set", "evaluate", "git_commit", "iqm", "read_results", "test_set"]
 __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agent", "evaluate_during_training"]
 __all__ += ["record_gif", "final_test", "resume_args", "EvaluationStopped"]
-__all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint"]
-__all__ += ["PhaseTimer", "RewardScale", "UsageError", "check_args", "default_signals", "open_run", "print_progress"]
-__all__ += ["leave_signals_to_parent", "machine", "note_machine", "stop_on_signals"]
+__all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint", "script_agent"]
+__all__ += ["PhaseTimer", "RewardScale", "RunArgs", "UsageError", "check_args", "default_signals", "open_run"]
+__all__ += ["print_progress"]
+__all__ += ["leave_signals_to_parent", "machine", "note_machine", "run_script", "stop_on_signals"]

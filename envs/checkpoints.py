@@ -1,5 +1,5 @@
 """Checkpoints: ``last.pt`` (what a resumed run needs to continue exactly), ``best.pt``, reading them back with
-clear errors, and a resumed run's arguments."""
+clear errors, a resumed run's arguments, and the agent a script builds for them."""
 
 from __future__ import annotations
 
@@ -83,3 +83,12 @@ def checkpoint_note(run_dir) -> str:
     if not os.path.exists(path):
         return f"no checkpoint was written yet (last.pt comes every --checkpoint-freq updates) in {run_dir}"
     return f"the last good checkpoint is {path} (step {load_checkpoint(path)['global_step']})"
+
+
+def script_agent(script, args, obs_space, action_space):
+    """The agent that the training script (module) ``script`` builds in its ``main`` for ``args``: a baseline's
+    ``make_agent`` (its MLPAgent or CNNAgent by env), a Reparam script's one ``Agent`` class."""
+    if hasattr(script, "make_agent"):
+        return script.make_agent(args, obs_space, action_space)
+    options = {"bf16": args.bf16} if hasattr(args, "bf16") else {}  # the CarRacing CNN's option
+    return script.Agent(obs_space, action_space, **options, policy=args.policy)

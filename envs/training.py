@@ -1,10 +1,7 @@
-"""Run bookkeeping, what every training script shares and is not the algorithm: argument checks, Ctrl-C/SIGTERM
-handling, phase timers, the machine rows, the run directory and its lock, the progress line, and a run's
-evaluations on E_eval and its final test on E_test.
-
-The evaluation runner and the sets are ``envs.protocol``'s, checkpoints ``envs.checkpoints``', ``results.json``
-``envs.results``'.
-"""
+"""Run bookkeeping, what every training script shares and is not the algorithm: the run's arguments (``RunArgs``)
+and their checks, Ctrl-C/SIGTERM handling, phase timers, the machine rows, the run directory and its lock, the
+progress line, a run's evaluations on E_eval and its final test on E_test, and the command line's errors
+(``run_script``)."""
 
 from __future__ import annotations
 
@@ -17,7 +14,7 @@ import socket
 import sys
 import time
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 
@@ -26,6 +23,35 @@ from envs.checkpoints import load_checkpoint
 from envs.params import param_space
 from envs.protocol import EvaluationStopped, aggregate, eval_set, evaluate_agent, iqm, record_gif, test_set
 from envs.results import write_results
+
+
+@dataclasses.dataclass(kw_only=True)
+class RunArgs:
+    """The arguments every training script's ``Args`` inherits: the device, the run directory and resuming, and the
+    paper's evaluation protocol (E_eval during training, the final test on E_test). Not the algorithm."""
+
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, cuda will be used when available"""
+    capture_video: bool = False
+    """if toggled, the first E_eval episode of every evaluation is saved as a GIF under `runs/{run_name}/videos`"""
+    runs_dir: str = "runs"
+    """directory of the runs (TensorBoard events, checkpoints, results.json)"""
+    run_name: Optional[str] = None
+    """name of the run directory (default: `{env}__{method}__{seed}__{timestamp}`)"""
+    resume: Optional[str] = None
+    """continue the run saved in this `last.pt` with its saved arguments (and --total-timesteps where given)"""
+    eval_freq: int = 10_000
+    """evaluate on E_eval every this many steps (and at the end)"""
+    eval_episodes: int = 10
+    """the number of E_eval pairs per evaluation (the first k of envs.eval_set)"""
+    test_episodes: int = 500
+    """the number of E_test pairs of the final test of best.pt (the first k of envs.test_set)"""
+    eval_envs: int = 4
+    """the number of parallel envs in evaluation and test"""
+    checkpoint_freq: int = 10
+    """write last.pt every this many updates"""
 
 
 def check_args(args, curriculum_checks: Callable[[Any, int], Iterable[tuple[str, bool, Any]]] | None = None) -> None:
@@ -322,3 +348,16 @@ def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, 
     print(f"test on {test['n']} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")
     print(f"results: {path}")
     return path
+
+
+def run_script(main: Callable, args, script: str):
+    """A training script's command line: ``main(args)``, its errors as one line each (exit status 2 for bad usage)."""
+    try:
+        return main(args)
+    except UsageError as e:
+        print(f"{script}: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except FloatingPointError as e:  # the NaN guard: its message says which checkpoint holds the last good state
+        sys.exit(f"{script}: error: {e}")
+    except KeyboardInterrupt:  # a second Ctrl-C: last.pt is the last one written (every --checkpoint-freq updates)
+        sys.exit(f"{script}: interrupted; continue with --resume <run dir>/last.pt")

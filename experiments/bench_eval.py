@@ -59,7 +59,7 @@ def main() -> None:
     torch.set_num_threads(cli.torch_threads or args.torch_threads)
     env = gym.make(envs.ENV_IDS[cli.env])
     torch.manual_seed(0)
-    agent = script.make_agent(args, env.observation_space, env.action_space).eval()
+    agent = envs.script_agent(script, args, env.observation_space, env.action_space).eval()
     env.close()
     if cli.checkpoint:
         try:

@@ -84,7 +84,7 @@ def eval_seconds(module, flags: list[str]) -> tuple[float, object]:
 
     args = tyro.cli(module.Args, args=flags)
     env = gym.make(args.env_id)
-    agent = module.make_agent(args, env.observation_space, env.action_space).eval()
+    agent = module.envs.script_agent(module, args, env.observation_space, env.action_space).eval()
     env.close()
     t0 = time.perf_counter()
     pairs = module.envs.eval_set(args.env)[: args.eval_episodes]

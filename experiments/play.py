@@ -63,7 +63,7 @@ def load_run(path: str):
         fields["env"] = name
     args = module.Args(**fields)
     env = gym.make(envs.ENV_IDS[name])
-    agent = module.make_agent(args, env.observation_space, env.action_space)
+    agent = envs.script_agent(module, args, env.observation_space, env.action_space)
     env.close()
     try:
         agent.load_state_dict(ckpt["agent"])

@@ -96,6 +96,6 @@ def u_trajectory(curriculum, width_factor=1.0, value_scale=1.0, updates=60):
     x = torch.randn(1000, 24, generator=torch.Generator().manual_seed(0))
     out = []
     for it in range(1, updates + 1):
-        cur.update(critic, x, None, it, updates)
+        cur.update(critic, x, it, updates)
         out.append((cur.psi_t - cur.psi_min) / width)
     return np.array(out)

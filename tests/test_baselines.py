@@ -103,7 +103,7 @@ def test_args_take_the_envs_defaults(bl, name, env):
 @pytest.mark.parametrize("env", ENVS)
 def test_vanilla_trains_on_the_default_only(bl, env):
     cur, sp = make(bl["vanilla"], env), envs.param_space(env)
-    assert cur.update(None, None, None, 1, 10) == {}
+    assert cur.update(None, None, 1, 10) == {}
     np.testing.assert_array_equal(cur.sample(50), np.tile(sp.default, (50, 1)))
     assert list(cur.summary().values()) == sp.default.tolist()
 
@@ -116,7 +116,7 @@ def test_random_covers_the_whole_range(bl, env):
     assert np.all(psi >= sp.low) and np.all(psi <= sp.high)
     assert np.all(psi.min(0) - sp.low < 0.001 * width) and np.all(sp.high - psi.max(0) < 0.001 * width)
     assert np.all(np.abs(psi.mean(0) - (sp.low + sp.high) / 2) < 0.01 * width)  # 4 standard errors
-    assert cur.update(None, None, None, 1, 10) == {}
+    assert cur.update(None, None, 1, 10) == {}
 
 
 @pytest.mark.parametrize("fraction", [1.0, 0.5])
@@ -126,7 +126,7 @@ def test_manual_bound_is_linear_and_reaches_psi_max_at_the_fraction(bl, env, fra
     np.testing.assert_array_equal(cur.psi_t, sp.low)  # t = 0
     bounds = [cur.psi_t]
     for t in range(1, T + 1):
-        log = cur.update(None, None, None, t, T)
+        log = cur.update(None, None, t, T)
         assert log["progress"] == pytest.approx(min(1.0, t / (fraction * T)))
         bounds.append(cur.psi_t)
         psi = cur.sample(200)
@@ -278,7 +278,7 @@ def test_curriculum_update_only_moves_psi_t(bl, agents, name, env, rule):
     before = [p.detach().clone() for p in agent.parameters()]
     cur = make(m, env, bound_rule=rule)
     init = cur.psi_t.copy()
-    log = cur.update(agent, b_x, None, iteration=1, num_iterations=1000)
+    log = cur.update(agent, b_x, iteration=1, num_iterations=1000)
     assert all(torch.equal(p, q) for p, q in zip(before, agent.parameters()))
     assert all(p.grad is None for p in agent.parameters())
     assert log["alpha_t"] == pytest.approx(1.001) and np.isfinite(log["objective"])
@@ -297,14 +297,14 @@ def test_curriculum_state_round_trip(bl, agents, name, env, tmp_path):
     agent, b_x = agents[env], batch(env, 50)
     kw = {"n_critic_samples": 20, "bound_rule": "normalized"} if name in ("frontier", "reverse") else {}  # cheap CNN
     cur = make(m, env, seed=3, **kw)
-    cur.update(agent, b_x, None, 1, 10)
+    cur.update(agent, b_x, 1, 10)
     cur.sample(7)
     torch.save(cur.state_dict(), tmp_path / "c.pt")  # as in last.pt
     other = make(m, env, seed=99, **kw)
     other.load_state_dict(torch.load(tmp_path / "c.pt", weights_only=False))
     assert other.summary() == cur.summary() and other.describe() == cur.describe()
     np.testing.assert_array_equal(other.sample(5), cur.sample(5))
-    assert other.update(agent, b_x, None, 2, 10) == cur.update(agent, b_x, None, 2, 10)
+    assert other.update(agent, b_x, 2, 10) == cur.update(agent, b_x, 2, 10)
     assert other.summary() == cur.summary()
     np.testing.assert_array_equal(other.sample(5), cur.sample(5))
 

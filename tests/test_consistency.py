@@ -1,9 +1,12 @@
 """Every training script shares its PPO code verbatim and imports nothing from the project but `envs`.
 
-Verbatim: the marked shared blocks, and outside them the agents (each baseline's MLPAgent / CNNAgent is the walker's /
-CarRacing's Agent, one make_agent in all baselines) and the Args fields of PPO and bookkeeping (same default, same
-docstring); the env-dependent defaults of the baselines (ENV_DEFAULTS) are the Reparam scripts' Args defaults. The
-scripts are read with `ast`, not imported (an import takes seconds).
+Verbatim: shared blocks 1 and 2 (env factory, init, GAE, truncation bootstrap, the PPO update) in all scripts, and
+block 3 (main: rollout, update, curriculum, evaluation) in all baselines; a Reparam script's main is the baselines'
+without the lines that feed finished episodes back to a curriculum (SPRL, ALP-GMM) and with its one agent class.
+Outside the blocks: the agents (each baseline's MLPAgent / CNNAgent is the walker's / CarRacing's Agent, one
+make_agent in all baselines) and the Args fields of PPO and bookkeeping (same default, same docstring); the
+env-dependent defaults of the baselines (ENV_DEFAULTS) are the Reparam scripts' Args defaults. The scripts are read
+with `ast`, not imported (an import takes seconds).
 """
 
 import ast
@@ -18,20 +21,33 @@ ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "reparam_ppo_walker.py"
 SCRIPTS = sorted([ROOT / "reparam_ppo_carracing.py", *(ROOT / "baselines").glob("*.py")])
 BLOCK = re.compile(r"^# === shared block (\d+):.*?^# === end of shared block \1 ===$", re.S | re.M)
+PPO_BLOCKS = ("1", "2")  # in every script, as in REFERENCE
+MAIN_BLOCK = "3"  # in every baseline, as in MAIN_REFERENCE; the Reparam scripts' main derives from it
 PROJECT_PACKAGES = {p.name for p in ROOT.iterdir() if p.is_dir() and not p.name.startswith(".")}
 PROJECT_PACKAGES |= {p.stem for p in ROOT.glob("*.py")}
 
 BASELINES = sorted((ROOT / "baselines").glob("*.py"))
+MAIN_REFERENCE = ROOT / "baselines" / "vanilla.py"
+# the lines of the baselines' main that a Reparam script's main does not have: each finished episode's feedback to
+# the curriculum (SPRL needs its first observation x0 and discounted return, ALP-GMM its return)
+FEEDBACK_LINES = (
+    'episode_x0 = [next_obs[obs_key][i].copy() for i in range(args.num_envs)] if ckpt is None else ckpt["episode_x0"]  # SPRL',
+    'discounted = float(final_info["discounted_return"][i])  # SPRL compares it with V',
+    'curriculum.record_episode(final_info["params"][i], ep_return, discounted, episode_x0[i])',
+    "episode_x0[i] = next_obs[obs_key][i].copy()",
+    'loop["episode_x0"] = episode_x0  # SPRL: the first observation of each env\'s running episode',
+)
+BASELINE_AGENT = "agent = make_agent(args, vec.single_observation_space, vec.single_action_space).to(device)"
+REPARAM_AGENT = re.compile(r"agent = Agent\(vec\.single_observation_space, vec\.single_action_space, [^()]*\)\.to\(device\)")
 REPARAM = {"walker": REFERENCE, "carracing": ROOT / "reparam_ppo_carracing.py"}  # env -> its Reparam script
 AGENTS = {"MLPAgent": "walker", "CNNAgent": "carracing"}  # a baseline's agent class -> the env whose Agent it copies
 # Args fields with the same annotation, default and docstring in every script
 SHARED_FIELDS = (
-    *("exp_name", "seed", "torch_deterministic", "cuda", "capture_video", "runs_dir", "run_name", "resume"),
-    *("total_timesteps", "num_envs", "num_steps", "anneal_lr", "gamma", "gae_lambda", "num_minibatches"),
-    *("update_epochs", "norm_adv", "clip_coef", "clip_vloss", "ent_coef", "vf_coef", "max_grad_norm", "target_kl"),
-    *("policy", "norm_reward"),
-    *("eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq", "batch_size", "num_iterations"),
-)
+    *("exp_name", "seed", "total_timesteps", "num_envs", "num_steps", "anneal_lr", "gamma", "gae_lambda"),
+    *("num_minibatches", "update_epochs", "norm_adv", "clip_coef", "clip_vloss", "ent_coef", "vf_coef"),
+    *("max_grad_norm", "target_kl", "policy", "norm_reward", "batch_size", "num_iterations"),
+)  # and the fields of envs.RunArgs (the run directory, resuming, the evaluation protocol), which every Args inherits
+RUN_ARGS = ROOT / "envs" / "training.py"
 SAME_DEFAULT_FIELDS = ("max_episode_steps",)  # same annotation and default; the docstring names the env's time limit
 # Args fields whose default depends on the env: a Reparam script's default, a baseline's ENV_DEFAULTS[env] (and None
 # in its Args); curriculum_lr_ratio only where a baseline's ENV_DEFAULTS has one (frontier, reverse), and where the
@@ -47,8 +63,8 @@ class Field(NamedTuple):
     doc: str | None  # the string statement right after the field, as tyro reads it
 
 
-def blocks(path: Path) -> list[str]:
-    return [m.group(0) for m in BLOCK.finditer(path.read_text())]
+def blocks(path: Path) -> dict[str, str]:
+    return {m.group(1): m.group(0) for m in BLOCK.finditer(path.read_text())}
 
 
 def parse(path: Path) -> tuple[str, ast.Module]:
@@ -128,18 +144,43 @@ def diff(a: str, b: str, name_a: str, name_b: str, limit: int = 40) -> str:
     return "\n".join(lines[:limit] + ([f"... ({len(lines) - limit} more diff lines)"] if len(lines) > limit else []))
 
 
-def test_reference_has_the_shared_blocks():
-    found = blocks(REFERENCE)
-    assert len(found) == 2
-    assert "def main(args):" in found[1] and "optimizer.step()" in found[1]
+def test_references_have_the_shared_blocks():
+    found, main = blocks(REFERENCE), blocks(MAIN_REFERENCE)
+    assert sorted(found) == [*PPO_BLOCKS, MAIN_BLOCK] and MAIN_BLOCK in main
+    assert "def ppo_update(" in found["2"] and "optimizer.step()" in found["2"] and "def compute_gae(" in found["2"]
+    assert "def main(args):" in main[MAIN_BLOCK] and "ppo_update(" in main[MAIN_BLOCK]
+    assert all(line in main[MAIN_BLOCK] for line in FEEDBACK_LINES) and BASELINE_AGENT in main[MAIN_BLOCK]
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)
 def test_shared_blocks_are_identical(script):
     reference, other = blocks(REFERENCE), blocks(script)
-    assert len(other) == len(reference), f"{script.name} must contain the {len(reference)} shared blocks"
-    for i, (a, b) in enumerate(zip(reference, other, strict=True), start=1):
-        assert a == b, f"shared block {i} of {script.name} differs from {REFERENCE.name}"
+    assert sorted(other) == sorted(reference), f"{script.name} must contain the shared blocks {sorted(reference)}"
+    for i in PPO_BLOCKS:
+        assert reference[i] == other[i], f"shared block {i} of {script.name} differs from {REFERENCE.name}"
+    if script in BASELINES:
+        a, b = blocks(MAIN_REFERENCE)[MAIN_BLOCK], other[MAIN_BLOCK]
+        assert a == b, (
+            f"shared block 3 (main) of {script.name} differs from {MAIN_REFERENCE.name}:\n{diff(a, b, 'vanilla', script.name)}"
+        )
+
+
+@pytest.mark.parametrize("script", REPARAM.values(), ids=lambda p: p.name)
+def test_reparam_main_is_the_baselines_main_without_episode_feedback(script):
+    """A diff of a Reparam script against a baseline shows only the curriculum: main differs by FEEDBACK_LINES (which
+    Reparam, adapting from the value alone, does not need) and the agent's class."""
+    baseline = blocks(MAIN_REFERENCE)[MAIN_BLOCK].splitlines()
+    expected = [line for line in baseline if line.strip() not in FEEDBACK_LINES]
+    assert len(baseline) - len(expected) == len(FEEDBACK_LINES)
+    got = blocks(script)[MAIN_BLOCK].splitlines()
+    agent_lines = [i for i, line in enumerate(got) if REPARAM_AGENT.fullmatch(line.strip())]
+    assert len(agent_lines) == 1, f"{script.name}'s main must build its Agent once: `{REPARAM_AGENT.pattern}`"
+    got[agent_lines[0]] = got[agent_lines[0]][: -len(got[agent_lines[0]].lstrip())] + BASELINE_AGENT
+    if got != expected:
+        pytest.fail(
+            f"{script.name}'s main differs from the baselines' beyond the episode feedback:\n"
+            + diff("\n".join(expected), "\n".join(got), "vanilla.py minus feedback", script.name)
+        )
 
 
 @pytest.mark.parametrize("script", [REFERENCE, *SCRIPTS], ids=lambda p: p.name)
@@ -196,6 +237,18 @@ def test_make_agent_is_the_same_in_every_baseline():
 
 
 # -- outside the marked blocks: the Args defaults ------------------------------------------------------------
+@pytest.mark.parametrize("script", [REFERENCE, *SCRIPTS], ids=lambda p: p.name)
+def test_args_inherit_the_run_arguments(script):
+    _, tree = parse(script)
+    args = top_level(tree, ast.ClassDef, "Args")
+    assert [ast.unparse(b) for b in args.bases] == ["envs.RunArgs"], f"{script.name}: Args must subclass envs.RunArgs"
+    _, run_tree = parse(RUN_ARGS)
+    run_fields = {n.target.id for n in top_level(run_tree, ast.ClassDef, "RunArgs").body if isinstance(n, ast.AnnAssign)}
+    assert {"eval_freq", "test_episodes", "resume", "runs_dir"} <= run_fields
+    redefined = sorted(run_fields & set(args_fields(script)))
+    assert not redefined, f"{script.name}: Args redefines envs.RunArgs fields {redefined}"
+
+
 def test_reference_has_the_shared_fields():
     fields = args_fields(REFERENCE)
     missing = [f for f in (*SHARED_FIELDS, *SAME_DEFAULT_FIELDS, *ENV_FIELDS) if f not in fields]
@@ -253,15 +306,19 @@ def test_env_defaults_are_the_reparam_scripts_defaults(script):
         pytest.fail(f"baselines/{script.name}:\n  " + "\n  ".join(problems))
 
 
-if __name__ == "__main__":  # `python tests/test_consistency.py --sync`: copy the reference's blocks into every script
+if __name__ == "__main__":  # `python tests/test_consistency.py --sync`: copy the references' blocks into the scripts
     import sys
 
     if sys.argv[1:] != ["--sync"]:
-        sys.exit(f"usage: python {sys.argv[0]} --sync   (after editing the shared blocks of {REFERENCE.name})")
-    reference = {m.group(1): m.group(0) for m in BLOCK.finditer(REFERENCE.read_text())}
+        sys.exit(
+            f"usage: python {sys.argv[0]} --sync   (after editing a shared block of {REFERENCE.name} or {MAIN_REFERENCE.name})"
+        )
+    ppo, main = {i: blocks(REFERENCE)[i] for i in PPO_BLOCKS}, blocks(MAIN_REFERENCE)[MAIN_BLOCK]
     for script in SCRIPTS:
         text = script.read_text()
-        synced = BLOCK.sub(lambda m: reference[m.group(1)], text)
+        wanted = {**ppo, **({MAIN_BLOCK: main} if script in BASELINES else {})}
+        synced = BLOCK.sub(lambda m, wanted=wanted: wanted.get(m.group(1), m.group(0)), text)
         if synced != text:
             script.write_text(synced)
             print(f"synced {script.relative_to(ROOT)}")
+    print(f"the Reparam scripts' main (block {MAIN_BLOCK}) is theirs to edit: test_reparam_main_is_the_baselines_main_...")

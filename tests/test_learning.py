@@ -34,13 +34,13 @@ def train(rp, tmp_path, **overrides):
 
 
 def record_rollout(rp, monkeypatch):
-    """Wrap make_agent and compute_gae: the first GAE call's inputs, outputs and a copy of the agent at that moment
-    (the weights that produced the rollout: the update comes after)."""
+    """Wrap the agent's class and compute_gae: the first GAE call's inputs, outputs and a copy of the agent at that
+    moment (the weights that produced the rollout: the update comes after)."""
     agents, calls = [], []
-    make_agent, compute_gae = rp.make_agent, rp.compute_gae
+    agent_class, compute_gae = rp.Agent, rp.compute_gae
 
-    def recording_make_agent(*a, **kw):
-        agents.append(make_agent(*a, **kw))
+    def recording_agent(*a, **kw):
+        agents.append(agent_class(*a, **kw))
         return agents[-1]
 
     def recording_compute_gae(rewards, values, dones, next_value, next_done, gamma, gae_lambda):
@@ -50,9 +50,28 @@ def record_rollout(rp, monkeypatch):
         calls[-1]["agent"] = copy.deepcopy(agents[-1])
         return advantages, returns
 
-    monkeypatch.setattr(rp, "make_agent", recording_make_agent)
+    monkeypatch.setattr(rp, "Agent", recording_agent)
     monkeypatch.setattr(rp, "compute_gae", recording_compute_gae)
     return agents, calls
+
+
+def episode_returns(logs):
+    """The returns of the finished episodes of the envs' logs, in the order they ended (envs step in lockstep: the
+    step count orders them, the env's index breaks ties, as the training loop meets them)."""
+    ended = []
+    for i, log in enumerate(logs):
+        steps, ret = 0, None
+        for entry in log:
+            if entry[0] == "reset":
+                if ret is not None:  # a TimeLimit truncation: the episode ended without a terminal step
+                    ended.append((steps, i, ret))
+                ret = 0.0
+            else:
+                steps, ret = steps + 1, ret + entry[2]
+                if entry[3]:
+                    ended.append((steps, i, ret))
+                    ret = None
+    return [r for _, _, r in sorted(ended)]
 
 
 def transitions(log):
@@ -143,16 +162,9 @@ def test_ppo_learns_the_tiny_task(rp, tmp_path, monkeypatch, policy):
     sign or the log-prob of another action: it falls (margins < -0.07, last < -4.7); with the log-prob of one action
     dimension only: it rises by < 0.39, to < -2.5. With --policy beta (seeds 0-4): from -1.53 .. -1.66 (a narrower
     initial policy, Beta(1.69, 1.69) on the box) to -0.39 .. -0.56 (margin +1.04 .. +1.14)."""
-    returns, record_episode = [], rp.Curriculum.record_episode
-
-    def recording_record_episode(self, psi, episodic_return, discounted_return, x0):
-        returns.append(episodic_return)
-        return record_episode(self, psi, episodic_return, discounted_return, x0)
-
-    monkeypatch.setattr(rp.Curriculum, "record_episode", recording_record_episode)
     t0 = time.time()
     sizes = dict(num_steps=32, total_timesteps=8192, num_minibatches=4, update_epochs=10, n_critic_samples=64)
-    train(rp, tmp_path, learning_rate=3e-3, policy=policy, **sizes)
+    returns = episode_returns(train(rp, tmp_path, learning_rate=3e-3, policy=policy, **sizes))
     k = len(returns) // 5
     first, last = np.mean(returns[:k]), np.mean(returns[-k:])
     print(f"{len(returns)} episodes in {time.time() - t0:.1f} s: mean return {first:.3f} -> {last:.3f}")

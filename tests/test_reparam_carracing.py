@@ -22,7 +22,7 @@ def rc():
 
 def make_agent(rc):
     env = envs.CarRacingObstacles()
-    return rc.make_agent(rc.Args(), env.observation_space, env.action_space), env
+    return rc.Agent(env.observation_space, env.action_space), env
 
 
 def test_agent_shapes_and_uint8_input(rc):

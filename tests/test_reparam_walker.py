@@ -154,7 +154,7 @@ def test_beta_term_continues_a_move_and_beta_pull_stops_it(rp, rule):
         cur = rp.Curriculum(rp.Args(seed=0, beta=1.0, beta_pull=pull, bound_rule=rule))
         cur.psi_prev = cur.psi_t - np.array([0.05, 0.01, 0.0005])  # the last update raised every bound
         before = cur.psi_t.copy()
-        cur.update(FlatCritic(), torch.zeros(1000, 24), None, 1, 10)
+        cur.update(FlatCritic(), torch.zeros(1000, 24), 1, 10)
         assert np.all(cur.g < 0) if not pull else np.all(cur.g > 0)
         moved[pull] = cur.psi_t - before
     assert np.all(moved[False] > 0) and np.all(moved[True] == 0)
@@ -175,7 +175,7 @@ def test_curriculum_update_only_moves_psi_t(rp):
     before = [p.detach().clone() for p in agent.parameters()]
     cur = rp.Curriculum(args)
     b_x = torch.randn(1000, 24)
-    log = cur.update(agent, b_x, None, iteration=1, num_iterations=1000)
+    log = cur.update(agent, b_x, iteration=1, num_iterations=1000)
     assert all(torch.equal(p, q) for p, q in zip(before, agent.parameters()))
     assert all(p.grad is None for p in agent.parameters())
     assert log["alpha_t"] == pytest.approx(1.001)
@@ -190,13 +190,13 @@ def test_curriculum_update_only_moves_psi_t(rp):
 def test_curriculum_state_round_trip(rp, rule):
     agent, x = walker_agent(rp), torch.randn(1000, 24)
     cur = rp.Curriculum(rp.Args(seed=3, bound_rule=rule))
-    cur.update(agent, x, None, 1, 10)
+    cur.update(agent, x, 1, 10)
     other = rp.Curriculum(rp.Args(seed=99, bound_rule=rule))
     other.load_state_dict(cur.state_dict())
     np.testing.assert_array_equal(other.sample(5), cur.sample(5))
     np.testing.assert_array_equal(other.psi_t, cur.psi_t)
-    cur.update(agent, x, None, 2, 10)
-    other.update(agent, x, None, 2, 10)  # the running RMS of the normalized rule is part of the state
+    cur.update(agent, x, 2, 10)
+    other.update(agent, x, 2, 10)  # the running RMS of the normalized rule is part of the state
     np.testing.assert_array_equal(other.psi_t, cur.psi_t)
 
 
@@ -425,16 +425,19 @@ def test_ctrl_c_finishes_the_update_writes_last_pt_and_resumes(tmp_path):
 
 def test_every_training_episode_draws_psi_from_the_curriculum(rp, tmp_path, monkeypatch):
     """The first reset consumes the queued psi: each env's second episode must get a fresh draw, not the default."""
-    seen = []
-    real = rp.Curriculum.record_episode
-    monkeypatch.setattr(rp.Curriculum, "record_episode", lambda self, psi, *a: seen.append(psi.copy()) or real(self, psi, *a))
+    seen = []  # the psi of every training step, from the batches PPO updates on
+    real = rp.ppo_update
+    monkeypatch.setattr(
+        rp, "ppo_update", lambda agent, opt, batch, args: seen.append(batch[1].numpy()) or real(agent, opt, batch, args)
+    )
     args = rp.Args(total_timesteps=1000, eval_episodes=1, test_episodes=1, eval_envs=1, max_episode_steps=60, seed=4)
     path = rp.main(rp.Args(**{**vars(args), "runs_dir": str(tmp_path), "run_name": "run"}))
     bound = envs.read_results(path)["curriculum_curve"][-1][1]
-    assert len(seen) >= 12  # 250 steps on each of 4 envs, episodes of at most 60 steps
+    psi = np.concatenate(seen)
+    assert len(psi) == 1000 and len(np.unique(psi, axis=0)) >= 16  # 4 envs x episodes of at most 60 steps: >= 4 x 5
     space = envs.param_space("walker")
     upper = np.array([bound[f"upper_{n}"] for n in space.names], dtype=np.float32)
-    assert np.all(np.array(seen) <= upper) and np.all(np.array(seen) >= space.low.astype(np.float32))
+    assert np.all(psi <= upper) and np.all(psi >= space.low.astype(np.float32))
 
 
 POISON = """

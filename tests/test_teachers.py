@@ -214,18 +214,18 @@ def test_sprl_update_schedule_and_negative_returns(sp):
     for i in range(5):
         psi = cur.sample(1)[0]
         cur.record_episode(psi, -120.0, -120.0, np.full(24, 0.1, dtype=np.float32))
-    assert cur.update(critic, b_x, None, 1, 100)["updated"] == 0.0  # the update offset
-    assert cur.update(critic, b_x, None, 2, 100)["updated"] == 0.0
+    assert cur.update(critic, b_x, 1, 100)["updated"] == 0.0  # the update offset
+    assert cur.update(critic, b_x, 2, 100)["updated"] == 0.0
     np.testing.assert_array_equal(cur.mu, mu0)
-    log = cur.update(critic, b_x, None, 3, 100)
+    log = cur.update(critic, b_x, 3, 100)
     assert log["updated"] == 1.0 and log["n_episodes"] == 5.0 and not cur.episodes
     assert critic.calls == [(torch.float32, torch.float32, (5, 3))]
     cur.record_episode(cur.sample(1)[0], -120.0, -120.0, np.zeros(24, dtype=np.float32))
-    assert cur.update(critic, b_x, None, 4, 100)["updated"] == 0.0 and len(cur.episodes) == 1  # too few: kept
+    assert cur.update(critic, b_x, 4, 100)["updated"] == 0.0 and len(cur.episodes) == 1  # too few: kept
     for it in range(5, 25):  # negative returns: alpha stays 0 after the offset, and nothing becomes NaN
         for psi in cur.sample(4):
             cur.record_episode(psi, -100.0 - it, -100.0 - it, np.zeros(24, dtype=np.float32))
-        log = cur.update(critic, b_x, None, it, 100)
+        log = cur.update(critic, b_x, it, 100)
         assert log["alpha"] == 0.0 and all(math.isfinite(v) for v in log.values())
         assert np.all(np.isfinite(cur.mu)) and np.all(np.exp(cur.log_std) >= 0.02 - 1e-12)
     assert all(math.isfinite(v) for v in cur.summary().values())
@@ -239,7 +239,7 @@ def test_sprl_alpha_follows_zeta_times_the_mean_discounted_return(sp):
     kl_before = cur.kl_to_target()
     for psi, discounted in zip(cur.sample(4), [30.0, 40.0, 50.0, 40.0]):
         cur.record_episode(psi, 400.0, discounted, np.zeros(24, dtype=np.float32))  # undiscounted 400: not used
-    log = cur.update(FakeCritic(lambda psi: 50.0 + 0 * psi[:, 0]), torch.zeros(1, 24), None, 1, 10)
+    log = cur.update(FakeCritic(lambda psi: 50.0 + 0 * psi[:, 0]), torch.zeros(1, 24), 1, 10)
     assert log["alpha"] == pytest.approx(0.5 * 40.0 / kl_before)
     assert cur.kl_to_target() < kl_before  # constant value: only the target term acts
 
@@ -257,7 +257,7 @@ def test_sprl_control_variate_a_constant_value_moves_nothing(sp):
         for psi in cur.sample(8):
             cur.record_episode(psi, -80.0, -50.0, np.zeros(24, dtype=np.float32))
         mu_old, ls_old = cur.mu.copy(), cur.log_std.copy()
-        log = cur.update(critic, torch.zeros(1, 24), None, it, 100)
+        log = cur.update(critic, torch.zeros(1, 24), it, 100)
         assert log["kl_step"] <= args.kl_eps and log["at_psi_min"] == 0.0
         assert float(sp.gauss_kl(t64(mu_old), t64(ls_old), t64(cur.mu), t64(cur.log_std))) <= args.kl_eps + 1e-12
         assert np.all((cur.mu >= 0) & (cur.mu <= 1))
@@ -272,7 +272,7 @@ def test_sprl_growing_skill_moves_p_to_the_target(sp):
         critic = FakeCritic(lambda psi, s=skill: s - 5.0 * psi[:, 1], x_dim=0)  # harder at high rho
         for psi in cur.sample(8):
             cur.record_episode(psi, 10 * skill, skill, np.zeros(24, dtype=np.float32))
-        cur.update(critic, torch.zeros(1, 24), None, it, 100)
+        cur.update(critic, torch.zeros(1, 24), it, 100)
         kls.append(cur.kl_to_target())
         assert np.all((cur.mu >= 0) & (cur.mu <= 1))
     assert kls[-1] < 0.2 * kls[0] and all(b <= a + 1e-9 for a, b in zip(kls[2:], kls[3:]))
@@ -291,7 +291,7 @@ def test_sprl_ratio_uses_the_density_that_drew_each_episode(sp, monkeypatch):
     seen = {}
     real_step = sp.sprl_step
     monkeypatch.setattr(sp, "sprl_step", lambda *a, **k: seen.setdefault("args", a) and real_step(*a, **k))
-    cur.update(FakeCritic(lambda psi: 10 * psi[:, 0]), torch.zeros(1, 24), None, 1, 10)
+    cur.update(FakeCritic(lambda psi: 10 * psi[:, 0]), torch.zeros(1, 24), 1, 10)
     c = t64(cur.normalise(np.concatenate([early, late]).astype(np.float32).astype(np.float64)))
     expected = torch.cat(
         [
@@ -328,7 +328,7 @@ def test_sprl_update_with_the_real_agents(sp):
         for psi in cur.sample(3):
             cur.record_episode(psi, 1.0, 1.0, x0)
         b_x = torch.zeros((1,) + x0.shape, dtype=torch.uint8 if name == "carracing" else torch.float32)
-        log = cur.update(agent, b_x, None, 1, 10)
+        log = cur.update(agent, b_x, 1, 10)
         assert log["n_episodes"] == 3.0 and all(math.isfinite(v) for v in log.values())
         env.close()
 
@@ -356,14 +356,14 @@ def test_sprl_state_round_trip(sp):
     for it in range(1, 4):
         for psi in a.sample(3):
             a.record_episode(psi, 20.0, 20.0, np.ones(24, dtype=np.float32))
-        a.update(critic, torch.zeros(1, 24), None, it, 10)
+        a.update(critic, torch.zeros(1, 24), it, 10)
     a.record_episode(a.sample(1)[0], 5.0, 5.0, np.ones(24, dtype=np.float32))  # a pending episode is part of the state
     b = make(99)
     b.load_state_dict(torch_round_trip(a.state_dict()))
     np.testing.assert_array_equal(b.sample(5), a.sample(5))
     for cur in (a, b):
         cur.record_episode(cur.sample(1)[0], 30.0, 30.0, np.ones(24, dtype=np.float32))
-        cur.update(critic, torch.zeros(1, 24), None, 4, 10)
+        cur.update(critic, torch.zeros(1, 24), 4, 10)
     np.testing.assert_array_equal(b.mu, a.mu)
     np.testing.assert_array_equal(b.sample(5), a.sample(5))
     assert b.summary() == a.summary()
