@@ -16,6 +16,9 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
   where on the test set a method fails;
 * ``orderings_<env>.md`` / ``.tex``: which of the paper's orderings hold here: every method's reward minus the
   paper's best method's and minus Vanilla's, with a bootstrap CI, beside the paper's difference;
+* ``paired_<env>.md`` / ``.tex``: every method against Vanilla and Random on the seeds both ran, seed by seed:
+  the mean of the per-seed differences with a paired bootstrap CI, and on how many seeds the method was ahead
+  (the seed's own luck, shared by both methods of a seed, drops out of the difference);
 * ``iqm_ci_<env>.md`` / ``.tex`` / ``.png``: the IQM of each method with a 95% stratified-bootstrap confidence
   interval (seeds resampled, then the episodes within each seed);
 * ``eval_curves_<env>.png``: E_eval return during training: every method's mean over seeds, smoothed (paper figure
@@ -260,6 +263,28 @@ def bootstrap_difference(a: list[np.ndarray], b: list[np.ndarray], n_boot: int =
     return (point, *_percentile_ci(stats, level))
 
 
+def bootstrap_paired_difference(a: list[np.ndarray], b: list[np.ndarray], n_boot: int = 2000, rng=None, level=0.95):
+    """Point estimate and percentile CI of the mean over seeds of mean(a[s]) - mean(b[s]), where a[s] and b[s] are
+    two methods' test returns on one seed s. Each resample draws the seeds with replacement, the same seeds for both
+    methods (the pairing), and within each drawn seed each method's episodes with replacement. Returns
+    ``(difference, low, high)``."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    a, b = _as_seeds(a, "bootstrap_paired_difference"), _as_seeds(b, "bootstrap_paired_difference")
+    if len(a) != len(b):
+        raise ValueError(f"bootstrap_paired_difference needs the same seeds of both methods, got {len(a)} and {len(b)}")
+    n = len(a)
+    point = float(np.mean([x.mean() - y.mean() for x, y in zip(a, b)]))
+    pick = rng.integers(0, n, size=(n_boot, n))
+    total = np.zeros(n_boot)
+    for s, (x, y) in enumerate(zip(a, b)):
+        rows, _ = np.nonzero(pick == s)
+        if rows.size:
+            dx = x[rng.integers(0, x.size, size=(rows.size, x.size))].mean(axis=1)
+            dy = y[rng.integers(0, y.size, size=(rows.size, y.size))].mean(axis=1)
+            total += np.bincount(rows, weights=dx - dy, minlength=n_boot)
+    return (point, *_percentile_ci(total / n, level))
+
+
 def _mean(values) -> float:
     values = [float(v) for v in values if v is not None]
     return float(np.mean(values)) if values else math.nan
@@ -411,6 +436,27 @@ def comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, 
     return out
 
 
+def paired_comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, boot_seed: int) -> dict:
+    """``{reference: {method: {seeds, diff, low, high, wins}}}``: every method against Vanilla and Random on the
+    seeds where both have test episodes (at least three), by ``bootstrap_paired_difference``; wins: the seeds on which
+    the method's mean test return is the higher."""
+    out = {}
+    for ref in ("vanilla", "random"):
+        if ref not in methods:
+            continue
+        out[ref] = {}
+        for m in methods:
+            both = [s for s in seeds if all(s in found.get(k, {}) and found[k][s]["test_episodes"] for k in (m, ref))]
+            if m == ref or len(both) < 3:
+                continue
+            a, b = (seed_returns([found[k][s] for s in both]) for k in (m, ref))
+            rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{m}-{ref}/paired".encode()]))
+            diff, low, high = bootstrap_paired_difference(a, b, n_boot=n_boot, rng=rng)
+            wins = int(sum(x.mean() > y.mean() for x, y in zip(a, b)))
+            out[ref][m] = {"seeds": both, "diff": diff, "low": low, "high": high, "wins": wins}
+    return out
+
+
 def curve_stats(curves: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per step (union over seeds): mean, SEM (ddof 1; 0 with one seed) and number of seeds, of ``{step: value}``."""
     steps = np.array(sorted(set().union(*curves))) if curves else np.array([])
@@ -465,6 +511,7 @@ def build(grid: dict, envs_wanted, methods_wanted, seeds_wanted, n_boot: int, bo
         summary[env] = {"methods": methods, "seeds": seeds, "test_episodes": test_n, "total_timesteps": steps, "rows": rows}
         summary[env]["commits"] = commits
         summary[env]["comparisons"] = comparisons(env, methods, found, seeds, n_boot, boot_seed)
+        summary[env]["paired"] = paired_comparisons(env, methods, found, seeds, n_boot, boot_seed)
     return summary
 
 
@@ -659,6 +706,34 @@ def orderings_table(env: str, s: dict, n_boot: int, boot_seed: int):
                 c["ordering"],
                 {None: "n/a", True: "yes", False: "no"}[c["paper_in_ci"]],
             ]
+        rows.append(cells)
+    return caption, header, rows, first_ablation(env, s)
+
+
+def paired_table(env: str, s: dict, n_boot: int, boot_seed: int):
+    """Each method against Vanilla and Random seed by seed, on the seeds both ran."""
+    refs = list(s["paired"])
+    caption = (
+        f"{ENV_TITLES.get(env, env)}: each method against {' and '.join(label(r) for r in refs) or 'no reference'} "
+        "on the same seeds. Δ: the mean over the seeds both ran (at least three) of the per-seed difference of mean "
+        "test returns, "
+        f"with a 95% paired bootstrap CI ({n_boot} resamples, generator seed {boot_seed}; the seeds resampled "
+        "together for both methods, then the episodes within each seed). Ahead: on how many of those seeds the "
+        "row's mean test return is the higher. With five to ten seeds the interval is rough; a CI that holds 0 "
+        f"does not separate the two. {episodes_note(s)}."
+    )
+    header = ["method"]
+    for ref in refs:
+        header += [f"Δ vs {label(ref)}, same seeds [95% CI]", "ahead"]
+    rows = []
+    for row in s["rows"]:
+        cells = [row_label(row)]
+        for ref in refs:
+            c = s["paired"][ref].get(row["method"])
+            if c is None:
+                cells += ["—", "—"]
+                continue
+            cells += [f"{signed(c['diff'])} [{signed(c['low'])}, {signed(c['high'])}]", f"{c['wins']}/{len(c['seeds'])}"]
         rows.append(cells)
     return caption, header, rows, first_ablation(env, s)
 
@@ -909,6 +984,7 @@ def generate(args, out: Path, envs_wanted, methods, seeds) -> int:
             f"iqm_ci_{env}": ci_table(env, s, args.bootstrap, args.bootstrap_seed),
             f"by_param_{env}": by_param_table(env, s),
             f"orderings_{env}": orderings_table(env, s, args.bootstrap, args.bootstrap_seed),
+            f"paired_{env}": paired_table(env, s, args.bootstrap, args.bootstrap_seed),
             f"selection_{env}": selection_table(env, s),
         }
         for name, (caption, header, rows, first_ablation) in tables.items():

@@ -392,6 +392,38 @@ def test_report_orderings_table(synthetic, tmp_path):
     assert cells[1:5] == ["—"] * 4 and cells[5].startswith("+305 [") and cells[6:9] == ["+37", "holds", "no"]
 
 
+def test_paired_bootstrap_removes_the_seed_effect():
+    """Two methods that share each seed's luck (seed means 0, 40, 80) and differ by +5 on every seed: the paired
+    CI excludes 0, the unpaired one (seeds resampled independently) does not."""
+    rng = np.random.default_rng(3)
+    luck = (0.0, 40.0, 80.0, 20.0, 60.0)
+    a = [rng.normal(m + 5.0, 5.0, size=200) for m in luck]
+    b = [rng.normal(m, 5.0, size=200) for m in luck]
+    diff, low, high = report.bootstrap_paired_difference(a, b, n_boot=500, rng=np.random.default_rng(0))
+    assert diff == pytest.approx(np.mean([x.mean() - y.mean() for x, y in zip(a, b)]))
+    assert 0 < low < diff < high and high - low < 3.0
+    _, ulow, uhigh = report.bootstrap_difference(a, b, n_boot=500, rng=np.random.default_rng(0))
+    assert ulow < 0 < uhigh and uhigh - ulow > 10 * (high - low)
+    with pytest.raises(ValueError, match="the same seeds of both methods"):
+        report.bootstrap_paired_difference(a, b[:4])
+
+
+def test_report_paired_table_uses_the_seeds_both_ran(tmp_path):
+    """Reparam on seeds 1-4, Random on 2-5: compared on seeds 2-4 only; Vanilla on two seeds: too few, no cell."""
+    for seed in (1, 2, 3, 4):
+        write_run(tmp_path / "runs", "reparam", seed, 10.0 * seed, 60.0)
+    for seed in (2, 3, 4, 5):
+        write_run(tmp_path / "runs", "random", seed, 10.0 * seed - 4.0, 60.0, upper=False)
+    for seed in (1, 2):
+        write_run(tmp_path / "runs", "vanilla", seed, 0.0, 60.0, upper=False)
+    s = run_report(tmp_path / "runs", tmp_path / "out", "--no-figures")["envs"]["walker"]
+    c = s["paired"]["random"]["reparam"]
+    assert c["seeds"] == [2, 3, 4] and c["diff"] == pytest.approx(4.0) and c["wins"] == 3
+    assert "reparam" not in s["paired"]["vanilla"] and "random" not in s["paired"]["vanilla"]
+    cells = md_row(tmp_path / "out" / "paired_walker.md", "Reparam (4/5 seeds)")
+    assert cells[1:3] == ["—", "—"] and cells[3].startswith("+4 [") and cells[4] == "3/3"
+
+
 def test_report_selection_table(synthetic, tmp_path):
     # best.pt chosen at the middle evaluation: its E_eval score is that evaluation's, the last one is the final's
     run = {"eval_curve": [[10_000, 5.0, 1.0], [20_000, 90.0, 1.0], [30_000, 40.0, 1.0]], "best_step": 20_000}
