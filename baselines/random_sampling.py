@@ -546,9 +546,9 @@ def main(args):
 
         # evaluation on E_eval (paper §5: every 10k steps; the best mean return's weights are best.pt), then last.pt;
         # a stop request skips or ends the evaluation (a resumed run does it first), so that a stop takes one update
-        is_last = iteration == args.num_iterations
-        eval_pending = False
+        is_last, eval_pending = iteration == args.num_iterations, False
         if global_step // args.eval_freq > (global_step - args.batch_size) // args.eval_freq or is_last:
+            progress.setdefault("loss_curve", []).append((global_step, losses))  # this update's diagnostics
             timer.lap()
             done = envs.evaluate_during_training(
                 agent, args.env, eval_pairs, step=global_step, stop=lambda: bool(stop_requested), **run_log, **eval_kwargs

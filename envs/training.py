@@ -316,8 +316,9 @@ def evaluate_during_training(agent, name: str, pairs, *, step: int, progress: di
 
 def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, writer, step: int, extra: dict, **kwargs):
     """The final test (paper §5): ``best.pt`` on the first ``args.test_episodes`` pairs of E_test, aggregated and
-    written with the run's curves to ``results.json``. ``kwargs`` go to :func:`evaluate`. Returns the path of
-    ``results.json``."""
+    written with the run's curves to ``results.json`` (``extra.loss_curve``: ``[step, {value_loss, policy_loss,
+    entropy, approx_kl, old_approx_kl, clipfrac, explained_variance}]`` of the update at each E_eval). ``kwargs``
+    go to :func:`evaluate`. Returns the path of ``results.json``."""
     best = load_checkpoint(os.path.join(run_dir, "best.pt"))
     agent.load_state_dict(best["agent"])
     test_machine = machine(step, kwargs.get("device", "cpu"))  # the test's own CPU: its records are bit-exact there
@@ -343,6 +344,7 @@ def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, 
             "machines": progress.get("machines", []),
             "test_machine": test_machine,
             "test_time_s": time.time() - t0,
+            "loss_curve": [[step, losses] for step, losses in progress.get("loss_curve", [])],
         },
     )
     print(f"test on {test['n']} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")

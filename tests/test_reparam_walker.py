@@ -259,6 +259,12 @@ def test_same_seed_same_result(tmp_path):
     assert a["curriculum_curve"] == b["curriculum_curve"]
     assert a["eval_curve"] == b["eval_curve"]
     assert a["test_episodes"] == b["test_episodes"]
+    assert a["extra"]["loss_curve"] == b["extra"]["loss_curve"]
+    # the PPO's diagnostics at each E_eval step: the entropy, KL and clip fraction a collapse shows in
+    assert [row[0] for row in a["extra"]["loss_curve"]] == [row[0] for row in a["eval_curve"]]
+    keys = {"value_loss", "policy_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac", "explained_variance"}
+    assert all(set(losses) == keys and 0 <= losses["clipfrac"] <= 1 for _, losses in a["extra"]["loss_curve"])
+    assert a["extra"]["loss_curve"][0][1]["entropy"] == pytest.approx(4 * (0.5 + 0.5 * np.log(2 * np.pi)), abs=0.3)
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path):
@@ -274,6 +280,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     assert resumed["curriculum_curve"] == whole["curriculum_curve"]
     assert resumed["eval_curve"] == whole["eval_curve"]
     assert resumed["test_episodes"] == whole["test_episodes"]
+    assert resumed["extra"]["loss_curve"] == whole["extra"]["loss_curve"]
     assert resumed["curriculum_curve"][-1][0] == 4000
     # the phase times go on from the checkpoint's: results.json times the whole run, not only its last process
     assert saved_timers["update"] > 0 and all(resumed["extra"]["timers_s"][k] > v for k, v in saved_timers.items())
