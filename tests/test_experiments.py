@@ -509,7 +509,7 @@ def test_ctrl_c_of_a_local_sweep_leaves_every_run_a_fresh_last_pt(tmp_path):
     while time.time() < deadline and not all(p.exists() and "step " in p.read_text() for p in logs):
         time.sleep(0.2)  # both trainers are in their loop (the progress line), long before any checkpoint
     os.killpg(proc.pid, signal.SIGINT)  # what the terminal does
-    out, _ = proc.communicate(timeout=120)
+    out, _ = proc.communicate(timeout=300)  # one update and last.pt: seconds when idle, minutes on a loaded VM
     assert proc.returncode == 130, out
     for log in logs:
         text = log.read_text()
