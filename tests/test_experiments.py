@@ -501,9 +501,14 @@ def test_ctrl_c_of_a_local_sweep_leaves_every_run_a_fresh_last_pt(tmp_path):
     cmd = [sys.executable, str(ROOT / "experiments" / "sweep.py"), "--env", "walker", "--methods", "reparam,vanilla"]
     cmd += ["--seeds", "0", "--workers", "2", "--runs-dir", str(tmp_path), "--total-timesteps", "400000", "--"]
     cmd += ["--eval-freq", "100000", "--eval-episodes", "1", "--test-episodes", "1", "--checkpoint-freq", "1000"]
+
+    def foreground():  # a group of its own and Ctrl-C at its default, as a terminal's foreground job has (a shell's
+        os.setsid()  # `cmd &` without job control starts its job with SIGINT ignored, and the pytest run may be one)
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
     proc = subprocess.Popen(
-        cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
-    )  # a group of its own, as a terminal's foreground job has
+        cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=foreground
+    )
     logs = [tmp_path / f"walker__{m}__0" / "train.log" for m in ("reparam", "vanilla")]
     deadline = time.time() + 120
     while time.time() < deadline and not all(p.exists() and "step " in p.read_text() for p in logs):
