@@ -211,15 +211,21 @@ def _iqm_rows(x: np.ndarray) -> np.ndarray:
     return x[:, k : x.shape[1] - k].mean(axis=1)
 
 
-def _bootstrap_draws(seeds: list[np.ndarray], row_stat, n_boot: int, rng) -> np.ndarray:
+def _mean_rows(x: np.ndarray) -> np.ndarray:
+    return x.mean(axis=1)
+
+
+def _bootstrap_draws(seeds: list[np.ndarray], row_stat, n_boot: int, rng, pick: np.ndarray | None = None) -> np.ndarray:
     """``n_boot`` stratified-bootstrap draws of the mean over seeds of ``row_stat`` (a per-row statistic).
 
     Each resample draws as many seeds as there are, with replacement, and for each drawn seed (independently,
     also when a seed is drawn twice) its episodes with replacement; its statistic is the mean over the drawn
-    seeds of ``row_stat`` of their resampled episodes.
+    seeds of ``row_stat`` of their resampled episodes. ``pick`` (``(n_boot, n)`` seed indices) gives the drawn
+    seeds instead, so that two methods' draws can share them (a paired comparison).
     """
     n = len(seeds)
-    pick = rng.integers(0, n, size=(n_boot, n))  # which seed fills each slot of each resample
+    if pick is None:
+        pick = rng.integers(0, n, size=(n_boot, n))  # which seed fills each slot of each resample
     total = np.zeros(n_boot)
     for s, x in enumerate(seeds):
         rows, _ = np.nonzero(pick == s)
@@ -258,8 +264,7 @@ def bootstrap_difference(a: list[np.ndarray], b: list[np.ndarray], n_boot: int =
     rng = np.random.default_rng(0) if rng is None else rng
     a, b = _as_seeds(a, "bootstrap_difference"), _as_seeds(b, "bootstrap_difference")
     point = float(np.mean([x.mean() for x in a]) - np.mean([x.mean() for x in b]))
-    row_mean = lambda x: x.mean(axis=1)  # noqa: E731
-    stats = _bootstrap_draws(a, row_mean, n_boot, rng) - _bootstrap_draws(b, row_mean, n_boot, rng)
+    stats = _bootstrap_draws(a, _mean_rows, n_boot, rng) - _bootstrap_draws(b, _mean_rows, n_boot, rng)
     return (point, *_percentile_ci(stats, level))
 
 
@@ -272,17 +277,10 @@ def bootstrap_paired_difference(a: list[np.ndarray], b: list[np.ndarray], n_boot
     a, b = _as_seeds(a, "bootstrap_paired_difference"), _as_seeds(b, "bootstrap_paired_difference")
     if len(a) != len(b):
         raise ValueError(f"bootstrap_paired_difference needs the same seeds of both methods, got {len(a)} and {len(b)}")
-    n = len(a)
     point = float(np.mean([x.mean() - y.mean() for x, y in zip(a, b)]))
-    pick = rng.integers(0, n, size=(n_boot, n))
-    total = np.zeros(n_boot)
-    for s, (x, y) in enumerate(zip(a, b)):
-        rows, _ = np.nonzero(pick == s)
-        if rows.size:
-            dx = x[rng.integers(0, x.size, size=(rows.size, x.size))].mean(axis=1)
-            dy = y[rng.integers(0, y.size, size=(rows.size, y.size))].mean(axis=1)
-            total += np.bincount(rows, weights=dx - dy, minlength=n_boot)
-    return (point, *_percentile_ci(total / n, level))
+    pick = rng.integers(0, len(a), size=(n_boot, len(a)))  # the same seeds for both methods
+    stats = _bootstrap_draws(a, _mean_rows, n_boot, rng, pick) - _bootstrap_draws(b, _mean_rows, n_boot, rng, pick)
+    return (point, *_percentile_ci(stats, level))
 
 
 def _mean(values) -> float:
