@@ -344,7 +344,7 @@ def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, 
             "machines": progress.get("machines", []),
             "test_machine": test_machine,
             "test_time_s": time.time() - t0,
-            "loss_curve": [[step, losses] for step, losses in progress.get("loss_curve", [])],
+            "loss_curve": progress.get("loss_curve", []),
         },
     )
     print(f"test on {test['n']} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")

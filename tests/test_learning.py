@@ -56,21 +56,16 @@ def record_rollout(rp, monkeypatch):
 
 
 def episode_returns(logs):
-    """The returns of the finished episodes of the envs' logs, in the order they ended (envs step in lockstep: the
-    step count orders them, the env's index breaks ties, as the training loop meets them)."""
+    """The returns of the finished episodes of the envs' logs (by ``transitions``), in the order they ended (envs
+    step in lockstep: the step count orders them, the env's index breaks ties, as the training loop meets them)."""
     ended = []
     for i, log in enumerate(logs):
-        steps, ret = 0, None
-        for entry in log:
-            if entry[0] == "reset":
-                if ret is not None:  # a TimeLimit truncation: the episode ended without a terminal step
-                    ended.append((steps, i, ret))
+        ret = 0.0
+        for t, (_, _, reward, _, done) in enumerate(transitions(log)):
+            ret += reward
+            if done:
+                ended.append((t + 1, i, ret))
                 ret = 0.0
-            else:
-                steps, ret = steps + 1, ret + entry[2]
-                if entry[3]:
-                    ended.append((steps, i, ret))
-                    ret = None
     return [r for _, _, r in sorted(ended)]
 
 
@@ -156,7 +151,7 @@ def test_value_loss_is_sb3_scale(rp, tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("policy", ["gaussian", "beta"])
-def test_ppo_learns_the_tiny_task(rp, tmp_path, monkeypatch, policy):
+def test_ppo_learns_the_tiny_task(rp, tmp_path, policy):
     """~2200 episodes (64 updates of 128 steps). Measured (seeds 0-9): the mean return of the first / last 20% of the
     episodes rises from -2.2 .. -2.5 to -0.5 .. -0.8 (margin +1.53 .. +1.83); seeds 0-4 with a flipped policy-gradient
     sign or the log-prob of another action: it falls (margins < -0.07, last < -4.7); with the log-prob of one action
