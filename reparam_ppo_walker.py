@@ -75,9 +75,9 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """if toggled, rewards are divided by the running std of the discounted return (SB3's VecNormalize)"""
 
     # Curriculum arguments (paper §4.2 "Curriculum Critic", table 4)
-    bound_rule: Literal["paper", "normalized"] = "paper"
-    """the bound step: paper (in raw units, as the paper writes it) or normalized (in each parameter's [0, 1]
-    coordinates, scaled by the gradient's running RMS: docs/design.md)"""
+    bound_rule: Literal["paper", "normalized"] = "normalized"
+    """the bound step: normalized (in each parameter's [0, 1] coordinates, scaled by the gradient's running RMS:
+    docs/design.md; the default, validated on seeds 0-4) or paper (in raw units, as the paper writes it)"""
     curriculum_lr: Optional[float] = None
     """the curriculum ("critic") learning rate lr (default: paper 2e-4; normalized 0.01, a fraction of the range)"""
     curriculum_lr_ratio: Optional[tuple[float, ...]] = None

@@ -161,7 +161,8 @@ def test_beta_term_continues_a_move_and_beta_pull_stops_it(rp, rule):
 
 
 def test_rule_defaults(rp):
-    paper, norm = rp.Args(), rp.Args(bound_rule="normalized")
+    assert rp.Args().bound_rule == "normalized"  # the walker's default since its grid (results/walker_normalized)
+    paper, norm = rp.Args(bound_rule="paper"), rp.Args()
     assert (paper.curriculum_lr, paper.curriculum_lr_ratio) == (2e-4, (2.0, 4.0, 1.0))
     assert (norm.curriculum_lr, norm.curriculum_lr_ratio) == (0.01, (1.0, 1.0, 1.0))
     assert rp.Args(bound_rule="normalized", curriculum_lr=0.02).curriculum_lr == 0.02
