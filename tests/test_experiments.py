@@ -647,10 +647,11 @@ def test_play_prints_every_episode_and_writes_a_gif(tiny_checkpoint, tmp_path, c
     assert capsys.readouterr().out.startswith("walker, psi = (f=2.5, rho=0, s=0)\nseed 0: return")
 
 
-def test_the_committed_walker_agent_plays_as_the_readme_says(capsys):
-    """results/pretrained/walker_reparam_seed0.pt still loads into today's agent and walks the easiest course."""
+@pytest.mark.parametrize("agent", ["walker_reparam_seed0.pt", "walker_reparam_normalized_seed2.pt"])
+def test_the_committed_walker_agent_plays_as_the_readme_says(capsys, agent):
+    """results/pretrained/walker_reparam_*.pt still load into today's agent and walk the easiest course."""
     play = load_script(ROOT / "experiments" / "play.py")
-    assert play.main([str(ROOT / "results/pretrained/walker_reparam_seed0.pt"), "--params", "2.0", "0.0", "0.0"]) == 0
+    assert play.main([str(ROOT / "results/pretrained" / agent), "--params", "2.0", "0.0", "0.0"]) == 0
     line = capsys.readouterr().out.splitlines()[1]  # "seed 0: return 250.8 in 1588 steps (failure none, ..." here
     ret, steps = float(line.split()[3]), int(line.split()[5])  # loose bounds: another CPU's floats may differ a little
     assert ret > 200 and 1000 < steps <= 1600 and "(failure none" in line, line
