@@ -44,6 +44,15 @@ def episode(ret, seed, walking_steps):
     }
 
 
+def test_a_run_with_a_variant_of_its_methods_defaults_is_a_method_of_its_own():
+    run = {"method": "reverse", "args": {}}
+    assert report.run_method(run) == "reparam-r"
+    run["args"] = {"bound_rule": "normalized", "beta_pull": True, "policy": "beta", "norm_reward": True}
+    assert report.run_method(run) == "reparam-r+normalized+pull+beta+normrew"
+    assert report.label("vanilla+beta+normrew") == "Vanilla (Beta policy, reward scaling)"
+    assert report.run_method({"method": "vanilla", "args": {"bound_rule": "paper", "policy": "gaussian"}}) == "vanilla"
+
+
 def write_run(root, method, seed, shift, train_time_s, steps=(1000, 2000, 3000), upper=True, **run_args):
     records = [episode(r + shift, 100 + i, 10 * seed) for i, r in enumerate(BASE)]
     eval_curve = [(s, shift + s / 100, 1.0) for s in steps]
