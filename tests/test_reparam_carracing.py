@@ -117,6 +117,18 @@ def test_bf16_run_end_to_end_and_its_warning_on_a_cpu_without_bf16(rc, tmp_path)
     assert ("warning: --bf16 on a CPU without bfloat16 units" in out.stderr) is emulated, out.stderr[-2000:]
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cuda_run_end_to_end_and_its_checkpoint_plays_on_the_cpu(tmp_path):
+    """--cuda: the env workers on the CPU, the rollout's policy, the update, the curriculum gradient and the
+    evaluations on the GPU; the record names the GPU, and the best.pt it wrote plays on a CPU-only agent."""
+    run_script(SCRIPT, [*SMOKE, "--beta", "1.0", "--cuda", "--update-epochs", "1", "--num-minibatches", "2"], tmp_path, "run")
+    results = check_run(tmp_path / "run", "carracing", "reparam-m", [1000, 2000], 2)
+    assert results["args"]["cuda"] is True and np.isfinite(results["test"]["mean"])
+    assert all(row["gpu"] for row in results["extra"]["machines"]), results["extra"]["machines"]
+    play = load_script(ROOT / "experiments" / "play.py")
+    assert play.main([str(tmp_path / "run" / "best.pt"), "--max-episode-steps", "50"]) == 0
+
+
 def test_killed_run_resumes_to_the_same_result(tmp_path):
     args = [*SMOKE, "--checkpoint-freq", "1", *FAST_CNN]  # killed after its first update, resumed to 2000 steps
     run_script(SCRIPT, args, tmp_path, "whole")
