@@ -141,7 +141,7 @@ def canonical_method(name: str) -> str:
 
 
 def run_method(r: dict) -> str:
-    """The grid's method of a results.json: its method, with ``+normalized`` / ``+pull`` for those variants."""
+    """The grid's method of a results.json: its method, with a ``+<variant>`` of VARIANTS for each variant it ran."""
     args = r.get("args") or {}
     suffix = "+normalized" * (args.get("bound_rule") == "normalized") + "+pull" * bool(args.get("beta_pull"))
     suffix += "+beta" * (args.get("policy") == "beta") + "+normrew" * bool(args.get("norm_reward"))
