@@ -77,8 +77,8 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """the maximum norm for the gradient clipping"""
     target_kl: Optional[float] = None
     """the target KL divergence threshold"""
-    policy: Literal["gaussian", "beta"] = "gaussian"
-    """the action distribution: gaussian (clipped to the action box, the paper's PPO) or beta (on the box)"""
+    policy: Literal["gaussian", "tanh-mean", "beta"] = "gaussian"
+    """the action distribution: gaussian (clipped to the box, the paper's PPO), tanh-mean (mean in [-1, 1]) or beta"""
     norm_reward: bool = False
     """if toggled, rewards are divided by the running std of the discounted return (SB3's VecNormalize)"""
     bf16: bool = False
@@ -126,7 +126,8 @@ class MLPAgent(nn.Module):
 
     policy "gaussian": a diagonal Normal, its samples clipped to the action box by the env step (the paper's PPO);
     "beta": a Beta(alpha, beta) per action dimension on u in (0, 1), action = low + u * (high - low): every sample
-    and the mean lie in the box (alpha, beta >= 1: unimodal)."""
+    and the mean lie in the box (alpha, beta >= 1: unimodal); "tanh-mean": the Gaussian with its mean tanh(.) in
+    [-1, 1], so that no update can carry the mean to where every sample clips to the same action."""
 
     def __init__(self, obs_space, action_space, policy="gaussian"):
         super().__init__()
@@ -163,6 +164,8 @@ class MLPAgent(nn.Module):
             u = u.clamp(BETA_EPS, 1 - BETA_EPS)  # a float32 sample may round to 0 or 1, where log_prob is infinite
             return self.act_low + u * self.act_width, probs.log_prob(u).sum(1), probs.entropy().sum(1), self.critic(h)
         action_mean = self.actor_mean(h)
+        if self.policy == "tanh-mean":
+            action_mean = torch.tanh(action_mean)
         # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
         probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
         if action is None:
@@ -175,7 +178,7 @@ class MLPAgent(nn.Module):
         if self.policy == "beta":
             alpha, beta = (nn.functional.softplus(out) + 1.0).chunk(2, 1)
             return self.act_low + alpha / (alpha + beta) * self.act_width
-        return out
+        return torch.tanh(out) if self.policy == "tanh-mean" else out
 
 
 class CNNAgent(nn.Module):
@@ -184,7 +187,8 @@ class CNNAgent(nn.Module):
 
     policy "gaussian": a diagonal Normal, its samples clipped to the action box by the env step (the paper's PPO);
     "beta": a Beta(alpha, beta) per action dimension on u in (0, 1), action = low + u * (high - low): every sample
-    and the mean lie in the box (alpha, beta >= 1: unimodal)."""
+    and the mean lie in the box (alpha, beta >= 1: unimodal); "tanh-mean": the Gaussian with its mean tanh(.) in
+    [-1, 1], so that no update can carry the mean to where every sample clips to the same action."""
 
     def __init__(self, obs_space, action_space, bf16=False, policy="gaussian"):
         super().__init__()
@@ -232,6 +236,8 @@ class CNNAgent(nn.Module):
             u = u.clamp(BETA_EPS, 1 - BETA_EPS)  # a float32 sample may round to 0 or 1, where log_prob is infinite
             return self.act_low + u * self.act_width, probs.log_prob(u).sum(1), probs.entropy().sum(1), self.critic(h)
         action_mean = self.actor_mean(h)
+        if self.policy == "tanh-mean":
+            action_mean = torch.tanh(action_mean)
         # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
         probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
         if action is None:
@@ -244,7 +250,7 @@ class CNNAgent(nn.Module):
         if self.policy == "beta":
             alpha, beta = (nn.functional.softplus(out) + 1.0).chunk(2, 1)
             return self.act_low + alpha / (alpha + beta) * self.act_width
-        return out
+        return torch.tanh(out) if self.policy == "tanh-mean" else out
 
 
 def make_agent(args, obs_space, action_space):

@@ -30,8 +30,8 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
 Several RUNS_DIRs may be given (e.g. ``results/walker results/walker_normalized``). A run trained with a
 variant of its method's defaults is a method of its own: ``--bound-rule normalized`` makes ``reparam`` the method
 ``reparam+normalized`` ("Reparam (normalized)"), ``--beta-pull`` adds ``+pull``, ``--policy beta`` ``+beta``,
-``--norm-reward`` ``+normrew``. Such a row sits after its base method's, and its "paper" cells are its base
-method's (the paper's claim about the method). ``--methods`` takes these names too.
+``--policy tanh-mean`` ``+tanhmean``, ``--norm-reward`` ``+normrew``. Such a row sits after its base method's, and
+its "paper" cells are its base method's (the paper's claim about the method). ``--methods`` takes these names too.
 
 ``--readme README.md`` also writes each table into that file, between the lines ``<!-- report:NAME -->`` and
 ``<!-- /report:NAME -->`` (NAME: a table above, e.g. ``paper_walker``), so a README's table is the report's.
@@ -133,7 +133,13 @@ PAPER = {
 
 # -- reading ----------------------------------------------------------------------------------------------------
 # a variant -> its label's words
-VARIANTS = {"normalized": "normalized", "pull": "beta pull", "beta": "Beta policy", "normrew": "reward scaling"}
+VARIANTS = {
+    "normalized": "normalized",
+    "pull": "beta pull",
+    "beta": "Beta policy",
+    "tanhmean": "tanh mean",
+    "normrew": "reward scaling",
+}
 
 
 def canonical_method(name: str) -> str:
@@ -144,7 +150,8 @@ def run_method(r: dict) -> str:
     """The grid's method of a results.json: its method, with a ``+<variant>`` of VARIANTS for each variant it ran."""
     args = r.get("args") or {}
     suffix = "+normalized" * (args.get("bound_rule") == "normalized") + "+pull" * bool(args.get("beta_pull"))
-    suffix += "+beta" * (args.get("policy") == "beta") + "+normrew" * bool(args.get("norm_reward"))
+    suffix += {"beta": "+beta", "tanh-mean": "+tanhmean"}.get(args.get("policy"), "")
+    suffix += "+normrew" * bool(args.get("norm_reward"))
     return canonical_method(r["method"]) + suffix
 
 

@@ -50,6 +50,8 @@ def test_a_run_with_a_variant_of_its_methods_defaults_is_a_method_of_its_own():
     run["args"] = {"bound_rule": "normalized", "beta_pull": True, "policy": "beta", "norm_reward": True}
     assert report.run_method(run) == "reparam-r+normalized+pull+beta+normrew"
     assert report.label("vanilla+beta+normrew") == "Vanilla (Beta policy, reward scaling)"
+    assert report.run_method({"method": "vanilla", "args": {"policy": "tanh-mean"}}) == "vanilla+tanhmean"
+    assert report.label("vanilla+tanhmean") == "Vanilla (tanh mean)"
     assert report.run_method({"method": "vanilla", "args": {"bound_rule": "paper", "policy": "gaussian"}}) == "vanilla"
 
 
