@@ -31,7 +31,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 SCRIPTS = {"carracing": "reparam_ppo_carracing.py", "walker": "reparam_ppo_walker.py"}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", choices=sorted(SCRIPTS), default="carracing")
     parser.add_argument("--checkpoint", default=None, help="a training script's best.pt or last.pt (default: untrained)")
@@ -41,7 +41,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="rounds (default 3)")
     parser.add_argument("--torch-threads", type=int, default=None, help="torch threads (default: the script's)")
     parser.add_argument("--root", default=str(Path(__file__).resolve().parents[1]), help="checkout to import from")
-    cli = parser.parse_args()
+    cli = parser.parse_args(argv)
     if cli.episodes < 1 or cli.num_envs < 1 or cli.repeats < 1 or min(cli.layouts) < 1:
         parser.error("--episodes, --num-envs, --repeats and --layouts must be >= 1")
 

@@ -31,6 +31,17 @@ def run_script(script: Path, args, runs_dir, name, check=True, timeout=300):
     return out
 
 
+def cli_error(module, argv, capsys) -> tuple[int, str]:
+    """A training script's command line ``argv`` that must fail, run in this process as the script's last line runs
+    it (tyro, then envs.run_script): its exit status and stderr. No interpreter start: seconds less per case."""
+    import pytest
+    import tyro
+
+    with pytest.raises(SystemExit) as exit_info:
+        envs.run_script(module.main, tyro.cli(module.Args, args=argv), f"{module.__name__}.py")
+    return exit_info.value.code, capsys.readouterr().err
+
+
 def kill_after_first_checkpoint(script: Path, args, runs_dir, name) -> Path:
     """Start a run, SIGKILL it as soon as its first last.pt exists (before its end), return that last.pt."""
     cmd = [sys.executable, str(script), *args, "--runs-dir", str(runs_dir), "--run-name", name]

@@ -786,9 +786,10 @@ def test_update_probe_prints_and_refuses_bad_input(tiny_checkpoint, capsys):
 
 
 # -- bench_eval ---------------------------------------------------------------------------------------------------
-def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint):
-    cmd = [sys.executable, str(ROOT / "experiments" / "bench_eval.py"), "--env", "walker", "--repeats", "2"]
-    cmd += ["--checkpoint", str(tiny_checkpoint), "--episodes", "3", "--num-envs", "2", "--layouts", "1", "2"]
+def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint, capsys):
+    flags = ["--env", "walker", "--repeats", "2", "--checkpoint", str(tiny_checkpoint), "--episodes", "3"]
+    flags += ["--num-envs", "2", "--layouts", "1", "2"]
+    cmd = [sys.executable, str(ROOT / "experiments" / "bench_eval.py"), *flags]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=300).stdout
     lines = out.splitlines()
     assert lines[0] == "walker: 3 E_eval episodes on 2 sub-envs, torch threads 1"
@@ -796,14 +797,18 @@ def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint):
     assert [r.split(":")[0] for r in rounds] == [f"round {r}, processes {k}" for r in (1, 2) for k in (1, 2)]
     assert len({r.split("inference), ")[1] for r in rounds}) == 1  # the same episodes (steps) in every layout
     assert lines[-2].startswith("processes 1: ") and lines[-1].startswith("processes 2: ") and "inference" in lines[-1]
-    for flags, needle in (
+    for bad, needle in (
         (["--layouts", "0"], "--layouts must be >= 1"),
         (["--episodes", "11"], "--episodes must be <= 10, the size of E_eval"),
         (["--layouts", "1", "3"], "--layouts: at most one process per sub-env, here 2"),
         (["--checkpoint", str(ROOT / "README.md")], "--checkpoint"),
-    ):
-        bad = subprocess.run([*cmd, *flags], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=60)
-        assert bad.returncode == 2 and needle in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+    ):  # in this process: argparse's error is the exit and its one line
+        bench, threads = load_script(ROOT / "experiments" / "bench_eval.py"), torch.get_num_threads()
+        with pytest.raises(SystemExit) as exit_info:
+            bench.main([*flags, *bad])
+        torch.set_num_threads(threads)  # bench_eval sets the script's before some of its checks
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and needle in err.splitlines()[-1], err
 
 
 # -- psi_probe ----------------------------------------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """reparam_ppo_carracing.py: the multi-input agent, end-to-end smoke runs, resume, bad input."""
 
+import helpers
 import numpy as np
 import pytest
 import torch
@@ -18,6 +19,18 @@ FAST_CNN = ["--update-epochs", "1", "--num-minibatches", "2", "--no-async-envs",
 @pytest.fixture(scope="module")
 def rc():
     return load_script(SCRIPT)
+
+
+REPARAM = [*SMOKE, "--beta", "0.0", *FAST_CNN]
+SHARED = pytest.mark.xdist_group("reparam_carracing_run")  # the tests that read reparam_run keep to one xdist worker
+
+
+@pytest.fixture(scope="module")
+def reparam_run(tmp_path_factory):
+    """An uninterrupted REPARAM run: the smoke test checks it, the kill test's resumed run must reproduce it."""
+    runs = tmp_path_factory.mktemp("carracing_reparam")
+    run_script(SCRIPT, REPARAM, runs, "run")
+    return runs / "run"
 
 
 def make_agent(rc):
@@ -104,18 +117,21 @@ def test_curriculum_defaults_are_the_papers(rc):
 @pytest.mark.parametrize(
     "extra, method",
     [
-        (["--beta", "0.0", *FAST_CNN], "reparam"),
+        pytest.param([], "reparam", marks=SHARED),  # reparam_run
         # the user's command on the default AsyncVectorEnv (the only CarRacing training run of the suite with it)
         (["--beta", "1.0", "--update-epochs", "1", "--num-minibatches", "2", "--torch-threads", "1"], "reparam-m"),
         (["--bidirectional", *FAST_CNN], "reparam-a"),
     ],
 )
-def test_smoke(tmp_path, extra, method):
-    run_script(SCRIPT, [*SMOKE, *extra], tmp_path, "run")
-    results = check_run(tmp_path / "run", "carracing", method, [1000, 2000], 2)
+def test_smoke(tmp_path, extra, method, request):
+    if extra:
+        run_script(SCRIPT, [*SMOKE, *extra], tmp_path, "run")
+    results = check_run(
+        tmp_path / "run" if extra else request.getfixturevalue("reparam_run"), "carracing", method, [1000, 2000], 2
+    )
     assert {"collisions", "collision_ratio", "tiles_visited", "grass_ratio"} <= set(results["test"])
     args = results["args"]
-    assert args["async_envs"] is ("--no-async-envs" not in extra)
+    assert args["async_envs"] is ("--no-async-envs" not in (extra or REPARAM))
     assert (args["beta"], args["bidirectional"]) == (1.0 if method == "reparam-m" else 0.0, method == "reparam-a")
     # each update moved psi_t[j] up where g_j < 0 and (Reparam-A only) down where g_j > 0, else not at all
     sp = envs.param_space("carracing")
@@ -155,12 +171,13 @@ def test_cuda_run_end_to_end_and_its_checkpoint_plays_on_the_cpu(tmp_path):
     assert play.main([str(tmp_path / "run" / "best.pt"), "--max-episode-steps", "50"]) == 0
 
 
-def test_killed_run_resumes_to_the_same_result(tmp_path):
-    args = [*SMOKE, "--checkpoint-freq", "1", *FAST_CNN]  # killed after its first update, resumed to 2000 steps
-    run_script(SCRIPT, args, tmp_path, "whole")
-    last = kill_after_first_checkpoint(SCRIPT, args, tmp_path, "killed")
+@SHARED
+def test_killed_run_resumes_to_the_same_result(tmp_path, reparam_run):
+    """Killed after its first update (checkpoints every update, which change nothing of the record), resumed to
+    2000 steps: the record of the uninterrupted run."""
+    last = kill_after_first_checkpoint(SCRIPT, [*REPARAM, "--checkpoint-freq", "1"], tmp_path, "killed")
     run_script(SCRIPT, ["--resume", str(last)], tmp_path, "ignored")
-    whole = envs.read_results(tmp_path / "whole" / "results.json")
+    whole = envs.read_results(reparam_run / "results.json")
     resumed = envs.read_results(tmp_path / "killed" / "results.json")
     assert resumed["curriculum_curve"] == whole["curriculum_curve"]
     assert resumed["eval_curve"] == whole["eval_curve"]
@@ -175,9 +192,15 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
         (["--num-steps", "-5"], "--num-steps must be > 0"),
     ],
 )
-def test_bad_cli_input_is_one_clear_line(tmp_path, bad, needle):
-    out = run_script(SCRIPT, [*SMOKE, *bad], tmp_path, "bad", check=False)
-    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and needle in out.stderr
+def test_bad_cli_input_is_one_clear_line(rc, tmp_path, capsys, bad, needle):
+    """The first case through a subprocess (the real command line), the others in this process."""
+    if bad[0] == "--curriculum-lr-ratio":
+        out = run_script(SCRIPT, [*SMOKE, *bad], tmp_path, "bad", check=False)
+        code, err = out.returncode, out.stderr
+    else:
+        code, err = helpers.cli_error(rc, [*SMOKE, *bad, "--runs-dir", str(tmp_path)], capsys)
+    assert code == 2 and err.strip().count("\n") == 0 and needle in err, err
+    assert not list(tmp_path.iterdir())  # refused before the run directory exists
 
 
 def test_bf16_cnn_agrees_with_fp32_on_a_fixed_batch(rc):

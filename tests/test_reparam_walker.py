@@ -2,9 +2,11 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import helpers
 import numpy as np
@@ -26,6 +28,32 @@ def rp():
 
 def run(args, runs_dir, name, check=True):
     return run_script(SCRIPT, args, runs_dir, name, check=check)
+
+
+# runs that several tests read: each is made once per xdist worker, so the tests that read one keep to one worker
+SHARED = pytest.mark.xdist_group("reparam_walker_runs")
+# the kill and SIGTERM tests' runs: checkpoints after every update, reward scaling (its state must resume too)
+RESUMED = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1", "--bound-rule", "normalized", "--norm-reward"]
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """A SMOKE run with the script's defaults; a test that changes its files works on a copy."""
+    runs = tmp_path_factory.mktemp("walker_smoke")
+    run(SMOKE, runs, "run")
+    return runs / "run"
+
+
+@pytest.fixture(scope="module")
+def whole_run(tmp_path_factory):
+    """The uninterrupted RESUMED run that an interrupted and resumed one must reproduce."""
+    runs = tmp_path_factory.mktemp("walker_whole")
+    run(RESUMED, runs, "whole")
+    return envs.read_results(runs / "whole" / "results.json")
+
+
+def copy_run(run_dir, tmp_path):
+    return Path(shutil.copytree(run_dir, tmp_path / run_dir.name))
 
 
 def walker_agent(rp):
@@ -234,16 +262,18 @@ def test_agent_value_is_differentiable_in_psi(rp):
 @pytest.mark.parametrize(
     "extra, method",
     [
-        ([], "reparam"),
+        pytest.param([], "reparam", marks=SHARED),  # the shared smoke run
         (["--beta", "1.0", "--capture-video"], "reparam-m"),
         (["--bidirectional", "--async-envs", "--policy", "beta"], "reparam-a"),
     ],
 )
-def test_smoke(tmp_path, extra, method):
-    run([*SMOKE, *extra], tmp_path, "run")
-    results = check_run(tmp_path / "run", "walker", method, [1000, 2000], 2)
+def test_smoke(tmp_path, extra, method, request):
+    if extra:
+        run([*SMOKE, *extra], tmp_path, "run")
+    run_dir = tmp_path / "run" if extra else request.getfixturevalue("smoke_run")
+    results = check_run(run_dir, "walker", method, [1000, 2000], 2)
     assert results["args"]["beta"] == (1.0 if "--beta" in extra else 0.0)
-    gifs = sorted((tmp_path / "run" / "videos").glob("*.gif"))
+    gifs = sorted((run_dir / "videos").glob("*.gif"))
     if "--capture-video" in extra:
         from PIL import Image
 
@@ -253,10 +283,10 @@ def test_smoke(tmp_path, extra, method):
         assert not gifs
 
 
-def test_same_seed_same_result(tmp_path):
-    run(SMOKE, tmp_path, "a")
+@SHARED
+def test_same_seed_same_result(tmp_path, smoke_run):
     run(SMOKE, tmp_path, "b")
-    a, b = (envs.read_results(tmp_path / name / "results.json") for name in ("a", "b"))
+    a, b = (envs.read_results(path / "results.json") for path in (smoke_run, tmp_path / "b"))
     assert a["curriculum_curve"] == b["curriculum_curve"]
     assert a["eval_curve"] == b["eval_curve"]
     assert a["test_episodes"] == b["test_episodes"]
@@ -268,16 +298,14 @@ def test_same_seed_same_result(tmp_path):
     assert a["extra"]["loss_curve"][0][1]["entropy"] == pytest.approx(4 * (0.5 + 0.5 * np.log(2 * np.pi)), abs=0.3)
 
 
-def test_killed_run_resumes_to_the_same_result(tmp_path):
-    args = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1", "--bound-rule", "normalized", "--norm-reward"]
-    run(args, tmp_path, "whole")
-    last = kill_after_first_checkpoint(SCRIPT, args, tmp_path, "killed")
+@SHARED
+def test_killed_run_resumes_to_the_same_result(tmp_path, whole_run):
+    last = kill_after_first_checkpoint(SCRIPT, RESUMED, tmp_path, "killed")
     saved = torch.load(last, weights_only=False)
     saved_timers, saved_step = saved["progress"]["timers_s"], saved["global_step"]
     out = run(["--resume", str(last)], tmp_path, "ignored-on-resume")  # no --total-timesteps: the run's own 4000
     assert "resumed" in out.stdout
-    whole = envs.read_results(tmp_path / "whole" / "results.json")
-    resumed = envs.read_results(tmp_path / "killed" / "results.json")
+    whole, resumed = whole_run, envs.read_results(tmp_path / "killed" / "results.json")
     assert resumed["curriculum_curve"] == whole["curriculum_curve"]
     assert resumed["eval_curve"] == whole["eval_curve"]
     assert resumed["test_episodes"] == whole["test_episodes"]
@@ -293,30 +321,32 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
         assert row["cpu"] == here["cpu"] and row["cpus"] == here["cpus"] >= 1 and row["gpu"] is None
 
 
-def test_a_run_stopped_in_its_final_test_resumes_to_the_test_alone(tmp_path):
+@SHARED
+def test_a_run_stopped_in_its_final_test_resumes_to_the_test_alone(tmp_path, smoke_run):
     """last.pt of the last update, results.json not yet written (a kill during the 500-episode test): the resumed
     run trains no further and writes the results.json the whole run would have, phase times included."""
-    run(SMOKE, tmp_path, "run")
-    whole = envs.read_results(tmp_path / "run" / "results.json")
-    (tmp_path / "run" / "results.json").unlink()
-    out = run(["--resume", str(tmp_path / "run" / "last.pt")], tmp_path, "ignored-on-resume")
+    run_dir = copy_run(smoke_run, tmp_path)
+    whole = envs.read_results(run_dir / "results.json")
+    (run_dir / "results.json").unlink()
+    out = run(["--resume", str(run_dir / "last.pt")], tmp_path, "ignored-on-resume")
     assert "resumed" in out.stdout and "step " not in out.stdout.replace("at step", "")  # no progress line: no update
-    resumed = envs.read_results(tmp_path / "run" / "results.json")
+    resumed = envs.read_results(run_dir / "results.json")
     for key in ("eval_curve", "curriculum_curve", "best_step", "test_episodes", "train_time_s"):
         assert resumed[key] == whole[key], key
     assert resumed["extra"]["timers_s"] == whole["extra"]["timers_s"] and whole["extra"]["timers_s"]["update"] > 0
     assert [m["from_step"] for m in resumed["extra"]["machines"]] == [0, 2000]  # the test's own process adds a row
 
 
-def test_resume_without_best_pt_is_a_clear_error_before_training(tmp_path):
+@SHARED
+def test_resume_without_best_pt_is_a_clear_error_before_training(tmp_path, smoke_run):
     """A last.pt carried to another machine without its best.pt: the final test would need it, so say so at once."""
-    run(SMOKE, tmp_path, "run")
-    (tmp_path / "run" / "best.pt").unlink()
-    (tmp_path / "run" / "results.json").unlink()
-    out = run(["--resume", str(tmp_path / "run" / "last.pt")], tmp_path, "ignored-on-resume", check=False)
+    run_dir = copy_run(smoke_run, tmp_path)
+    (run_dir / "best.pt").unlink()
+    (run_dir / "results.json").unlink()
+    out = run(["--resume", str(run_dir / "last.pt")], tmp_path, "ignored-on-resume", check=False)
     assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
-    assert "the run's best.pt (step " in out.stderr and f"is not beside it in {tmp_path / 'run'}" in out.stderr
-    assert not (tmp_path / "run" / "results.json").exists()
+    assert "the run's best.pt (step " in out.stderr and f"is not beside it in {run_dir}" in out.stderr
+    assert not (run_dir / "results.json").exists()
 
 
 def test_reward_scale_divides_by_the_running_std_of_the_discounted_return():
@@ -359,22 +389,24 @@ def test_phase_timer_adds_to_a_resumed_runs_totals():
         (["--bound-rule", "normalized", "--curriculum-lr", "0"], "--curriculum-lr must be > 0, got 0.0"),
     ],
 )
-def test_bad_cli_input_is_one_clear_line(tmp_path, bad, needle):
-    out = run([*SMOKE, *bad], tmp_path, "bad", check=False)
-    assert out.returncode == 2
-    assert out.stderr.strip().count("\n") == 0 and needle in out.stderr
+def test_bad_cli_input_is_one_clear_line(rp, tmp_path, capsys, bad, needle):
+    """In this process (the corrupt-checkpoint and missing-best.pt tests run the CLI's errors in a subprocess)."""
+    code, err = helpers.cli_error(rp, [*SMOKE, *bad, "--runs-dir", str(tmp_path)], capsys)
+    assert code == 2 and err.strip().count("\n") == 0 and needle in err, err
+    assert not list(tmp_path.iterdir())  # refused before the run directory exists
 
 
-def test_a_second_trainer_on_a_run_directory_is_refused(tmp_path):
-    """A resubmitted job or a second --resume beside a running trainer would write the same files."""
+def test_a_second_trainer_on_a_run_directory_is_refused(rp, tmp_path, capsys):
+    """A resubmitted job or a second --resume beside a running trainer would write the same files. The second
+    trainer runs in this process."""
     args = [*SMOKE, "--total-timesteps", "200000", "--eval-freq", "100000"]
     cmd = [sys.executable, str(SCRIPT), *args, "--runs-dir", str(tmp_path), "--run-name", "run"]
     first = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         assert first.stdout.readline().startswith("step ")  # training, with the directory locked
-        out = run(SMOKE, tmp_path, "run", check=False)
-        assert out.returncode == 2 and out.stderr.strip().count("\n") == 0, out.stderr
-        assert f"{tmp_path / 'run'} is in use by another trainer (pid {first.pid} on " in out.stderr
+        code, err = helpers.cli_error(rp, [*SMOKE, "--runs-dir", str(tmp_path), "--run-name", "run"], capsys)
+        assert code == 2 and err.strip().count("\n") == 0, err
+        assert f"{tmp_path / 'run'} is in use by another trainer (pid {first.pid} on " in err
     finally:
         first.kill()
         first.wait()
@@ -389,9 +421,9 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     assert out.stderr.strip().count("\n") == 0
 
 
-def test_results_json_is_plain_json(tmp_path):
-    run(SMOKE, tmp_path, "run")
-    data = json.loads((tmp_path / "run" / "results.json").read_text())
+@SHARED
+def test_results_json_is_plain_json(smoke_run):
+    data = json.loads((smoke_run / "results.json").read_text())
     assert data["best_step"] in (1000, 2000) and data["train_time_s"] > 0
     here = envs.machine(0, "cpu")  # the final test names its own CPU: its episodes are bit-exact on that kind
     assert data["extra"]["test_machine"]["cpu"] == here["cpu"] and data["extra"]["test_machine"]["from_step"] == 2000
@@ -483,14 +515,14 @@ def test_nan_guard_names_what_exists_and_flushes_tensorboard(tmp_path, first_bad
     assert events.Scalars("charts/episodic_return")  # written before the error and flushed at exit
 
 
-def test_sigterm_writes_last_pt_exits_143_and_resumes_exactly(tmp_path):
+@SHARED
+def test_sigterm_writes_last_pt_exits_143_and_resumes_exactly(tmp_path, whole_run):
     """A cluster's pre-emption notice (SIGTERM): finish the update, write last.pt, exit 128 + 15; the resumed run
-    ends as an uninterrupted one."""
-    args = [*SMOKE, "--total-timesteps", "3000", "--checkpoint-freq", "100"]
-    run(args, tmp_path, "whole")
+    ends as an uninterrupted one (whose checkpoints, every update, change nothing of its record)."""
+    args = [*RESUMED, "--checkpoint-freq", "100"]  # no checkpoint but the one the signal asks for
     cmd = [sys.executable, str(SCRIPT), *args, "--runs-dir", str(tmp_path), "--run-name", "run"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    assert proc.stdout.readline().startswith("step 1000/3000")  # the progress line after the first update
+    assert proc.stdout.readline().startswith("step 1000/4000")  # the progress line after the first update
     proc.send_signal(signal.SIGTERM)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 143, stderr
@@ -502,6 +534,6 @@ def test_sigterm_writes_last_pt_exits_143_and_resumes_exactly(tmp_path):
     assert saved["global_step"] == 2000 and saved["eval_pending"] is True
     assert [s for s, _, _ in saved["progress"]["eval_curve"]] == [1000]
     run(["--resume", str(last)], tmp_path, "ignored")
-    whole, resumed = (envs.read_results(tmp_path / name / "results.json") for name in ("whole", "run"))
+    whole, resumed = whole_run, envs.read_results(tmp_path / "run" / "results.json")
     assert resumed["curriculum_curve"] == whole["curriculum_curve"] and resumed["eval_curve"] == whole["eval_curve"]
     assert resumed["test_episodes"] == whole["test_episodes"]

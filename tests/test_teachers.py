@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import ROOT, check_run, load_script, run_script
+from helpers import ROOT, check_run, cli_error, load_script, run_script
 
 import envs
 
@@ -448,6 +448,7 @@ def test_smoke_walker_and_resume_with_the_same_teacher(tmp_path, method):
     ],
     ids=["sprl", "alpgmm"],
 )
-def test_bad_teacher_arguments_are_one_clear_line(tmp_path, script, bad, needle):
-    out = run_script(script, ["--env", "walker", *SMOKE, *bad], tmp_path, "bad", check=False)
-    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and needle in out.stderr
+def test_bad_teacher_arguments_are_one_clear_line(tmp_path, capsys, request, script, bad, needle):
+    module = request.getfixturevalue("sp" if script == SPRL else "ag")  # in this process, as the script runs it
+    code, err = cli_error(module, ["--env", "walker", *SMOKE, *bad, "--runs-dir", str(tmp_path)], capsys)
+    assert code == 2 and err.strip().count("\n") == 0 and needle in err, err
