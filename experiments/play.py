@@ -5,6 +5,7 @@
     python experiments/play.py runs/<run>/best.pt --gif docs/agent.gif             # an animated GIF of the first episode
     python experiments/play.py runs/<run>/best.pt --strip docs/agent.png           # a still strip of 6 frames
     python experiments/play.py runs/<run>/best.pt --render human                   # a window (needs a display)
+    python experiments/play.py runs/<run>/last.pt --actions                        # where the policy's actions lie
 
 The checkpoint (``best.pt`` or ``last.pt``) holds the arguments of the run that wrote it; they say which script
 built the agent (``exp_name``), for which env and with which settings. Each episode's return and the env's
@@ -72,6 +73,29 @@ def load_run(path: str):
     return agent.eval(), name, module, args, ckpt
 
 
+class ActionLog:
+    """An agent whose deterministic actions are kept, as the policy gives them (before the env's clip to the box)."""
+
+    def __init__(self, agent):
+        self.agent, self.actions = agent, []
+
+    def act(self, x, psi):
+        action = self.agent.act(x, psi)
+        self.actions.append(action.detach().cpu().numpy().copy())
+        return action
+
+
+def describe_actions(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> str:
+    """Per action dimension: the mean, the range and the share of steps outside the box (a Gaussian policy whose
+    mean left the box clips to one action at every step)."""
+    fmt = lambda v: "(" + ", ".join(f"{x:.2f}" for x in v) + ")"  # noqa: E731
+    outside = ((actions < low) | (actions > high)).mean(0)
+    return (
+        f"actions before the box's clip over {len(actions)} steps, per dimension: mean {fmt(actions.mean(0))}, "
+        f"min {fmt(actions.min(0))}, max {fmt(actions.max(0))}, outside the box {fmt(outside)}"
+    )
+
+
 def load_agent(path: str):
     """(agent, env name) from a checkpoint of any training script; clear errors for a bad or foreign file."""
     agent, name, *_ = load_run(path)
@@ -106,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--strip-frames", type=int, default=6, help="frames in the --strip PNG (default 6)")
     parser.add_argument("--render", choices=["none", "human"], default="none", help="human: show a window")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
+    parser.add_argument("--actions", action="store_true", help="also print the actions' mean, range and share outside the box")
     cli = parser.parse_args(argv)
     if cli.render != "human":
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # off-screen rendering for the GIF, no display needed
@@ -125,11 +150,12 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             raise envs.UsageError(str(e)) from None
         pairs = [(psi, cli.seed + k) for k in range(cli.episodes)]
+        logged = ActionLog(agent)
         if cli.render == "human":
             show = {"render_mode": "human", "max_steps": cli.max_episode_steps}
-            records = [envs.protocol.play_episode(agent, name, pair, **show)[0] for pair in pairs]
+            records = [envs.protocol.play_episode(logged, name, pair, **show)[0] for pair in pairs]
         else:
-            records = envs.evaluate_agent(agent, name, pairs, num_envs=1, asynchronous=False, max_steps=cli.max_episode_steps)
+            records = envs.evaluate_agent(logged, name, pairs, num_envs=1, asynchronous=False, max_steps=cli.max_episode_steps)
         if cli.gif:
             envs.record_gif(agent, name, pairs[0], cli.gif, max_steps=cli.max_episode_steps)
         if cli.strip:
@@ -144,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
     if len(records) > 1:
         returns = np.array([r["return"] for r in records])
         print(f"mean return {returns.mean():.1f} +- {returns.std():.1f} over {len(records)} episodes")
+    if cli.actions:
+        box = gym.make(envs.ENV_IDS[name]).action_space
+        print(describe_actions(np.concatenate(logged.actions), box.low, box.high))
     if cli.gif:
         print(f"gif: {cli.gif}")
     if cli.strip:

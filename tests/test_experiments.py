@@ -654,8 +654,14 @@ def test_play_prints_every_episode_and_writes_a_gif(tiny_checkpoint, tmp_path, c
     frame = envs.protocol.play_episode(agent, name, (np.array([2.9, 0.2, 0.01]), 0), max_steps=1, render_mode="rgb_array")
     w, h = frame[1][0].shape[1] // 2, frame[1][0].shape[0] // 2
     assert image.format == "PNG" and image.size == (4 * w + 3 * 4, h)  # 4 half-size frames, 4-pixel gaps
-    assert play.main([str(tiny_checkpoint), "--max-episode-steps", "120"]) == 0  # default psi, one episode
-    assert capsys.readouterr().out.startswith("walker, psi = (f=2.5, rho=0, s=0)\nseed 0: return")
+    assert play.main([str(tiny_checkpoint), "--max-episode-steps", "120", "--actions"]) == 0  # default psi, one episode
+    out = capsys.readouterr().out
+    assert out.startswith("walker, psi = (f=2.5, rho=0, s=0)\nseed 0: return")
+    length = int(out.splitlines()[1].split(" in ")[1].split()[0])
+    assert out.splitlines()[-1].startswith(f"actions before the box's clip over {length} steps, per dimension: mean (")
+    actions = np.array([[0.5, -3.0], [1.5, 0.0], [0.0, 0.5], [0.5, 0.5]])  # dim 0: one step above 1; dim 1: one below -1
+    line = play.describe_actions(actions, np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    assert line.endswith("mean (0.62, -0.50), min (0.00, -3.00), max (1.50, 0.50), outside the box (0.25, 0.25)")
 
 
 @pytest.mark.parametrize("agent", ["walker_reparam_seed0.pt", "walker_reparam_normalized_seed2.pt"])
