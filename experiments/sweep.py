@@ -629,7 +629,13 @@ def main(argv: list[str] | None = None) -> int:
 
     sweep = Sweep(results_dir, args.workers)
     pool = ThreadPoolExecutor(max_workers=args.workers)
-    finished = 0
+    finished, received = 0, []
+
+    def on_sigterm(signum, frame):  # kill, timeout, a session's end: as Ctrl-C (the scripts run in sessions of their
+        received.append(signum)  # own, so only the sweep can tell them to write last.pt; they would run on unseen)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     try:
         futures = [pool.submit(sweep.execute, r) for r in todo]
         for future in as_completed(futures):
@@ -639,14 +645,15 @@ def main(argv: list[str] | None = None) -> int:
             if r.status == "failed" and r.tail:
                 print("\n".join(f"    | {line}" for line in r.tail), flush=True)
     except KeyboardInterrupt:
-        print("sweep: interrupted, stopping the running scripts ...", file=sys.stderr, flush=True)
+        why = "SIGTERM" if received else "interrupted"
+        print(f"sweep: {why}, stopping the running scripts ...", file=sys.stderr, flush=True)
         sweep.stop()
         pool.shutdown(wait=True, cancel_futures=True)
         for r in todo:
             if r.status == "pending":
                 r.status = "not started"
         print_summary(runs)
-        return 130
+        return 128 + (received[0] if received else signal.SIGINT)
     pool.shutdown()
     print_summary(runs)
     failed = [r for r in runs if r.status == "failed"]

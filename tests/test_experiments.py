@@ -506,11 +506,14 @@ def test_sweep_runs_skips_and_resumes(tmp_path, capsys, sweep_env):
         assert results["args"]["total_timesteps"] == 1000 and results["curriculum_curve"][-1][0] == 1000
 
 
-def test_ctrl_c_of_a_local_sweep_leaves_every_run_a_fresh_last_pt(tmp_path):
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
+def test_ctrl_c_of_a_local_sweep_leaves_every_run_a_fresh_last_pt(tmp_path, how):
     """A terminal's Ctrl-C goes to its whole foreground process group. The trainers must get one SIGINT (the sweep's),
-    finish their update, write last.pt and stop; a second SIGINT would stop them at once, without last.pt."""
-    cmd = [sys.executable, str(ROOT / "experiments" / "sweep.py"), "--env", "walker", "--methods", "reparam,vanilla"]
-    cmd += ["--seeds", "0", "--workers", "2", "--runs-dir", str(tmp_path), "--total-timesteps", "400000", "--"]
+    finish their update, write last.pt and stop; a second SIGINT would stop them at once, without last.pt. A SIGTERM
+    to the sweep alone (kill, timeout) does the same; the trainers, in sessions of their own, would run on unseen."""
+    methods = ["reparam", "vanilla"] if how == "ctrl-c" else ["vanilla"]
+    cmd = [sys.executable, str(ROOT / "experiments" / "sweep.py"), "--env", "walker", "--methods", ",".join(methods)]
+    cmd += ["--seeds", "0", "--workers", str(len(methods)), "--runs-dir", str(tmp_path), "--total-timesteps", "400000", "--"]
     cmd += ["--eval-freq", "100000", "--eval-episodes", "1", "--test-episodes", "1", "--checkpoint-freq", "1000"]
 
     def foreground():  # a group of its own and Ctrl-C at its default, as a terminal's foreground job has (a shell's
@@ -520,19 +523,22 @@ def test_ctrl_c_of_a_local_sweep_leaves_every_run_a_fresh_last_pt(tmp_path):
     proc = subprocess.Popen(
         cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=foreground
     )
-    logs = [tmp_path / f"walker__{m}__0" / "train.log" for m in ("reparam", "vanilla")]
+    logs = [tmp_path / f"walker__{m}__0" / "train.log" for m in methods]
     deadline = time.time() + 120
     while time.time() < deadline and not all(p.exists() and "step " in p.read_text() for p in logs):
-        time.sleep(0.2)  # both trainers are in their loop (the progress line), long before any checkpoint
-    os.killpg(proc.pid, signal.SIGINT)  # what the terminal does
+        time.sleep(0.2)  # the trainers are in their loop (the progress line), long before any checkpoint
+    if how == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)  # what the terminal does
+    else:
+        proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=300)  # one update and last.pt: seconds when idle, minutes on a loaded VM
-    assert proc.returncode == 130, out
+    assert proc.returncode == (130 if how == "ctrl-c" else 143), out
     for log in logs:
         text = log.read_text()
         assert "stopped at step" in text and "continue with --resume" in text, text[-2000:]
         ckpt = torch.load(log.parent / "last.pt", weights_only=False)
         assert ckpt["global_step"] > 0 and not (log.parent / "results.json").exists()
-    assert "total: 2 interrupted" in out
+    assert f"total: {len(methods)} interrupted" in out
 
 
 def test_sweep_with_committed_results_redoes_nothing_on_a_fresh_machine(tmp_path, capsys, sweep_env):
