@@ -171,7 +171,9 @@ def main(argv: list[str] | None = None) -> int:
         returns = np.array([r["return"] for r in records])
         print(f"mean return {returns.mean():.1f} +- {returns.std():.1f} over {len(records)} episodes")
     if cli.actions:
-        box = gym.make(envs.ENV_IDS[name]).action_space
+        env = gym.make(envs.ENV_IDS[name])
+        box = env.action_space
+        env.close()
         print(describe_actions(np.concatenate(logged.actions), box.low, box.high))
     if cli.gif:
         print(f"gif: {cli.gif}")

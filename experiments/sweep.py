@@ -635,7 +635,7 @@ def main(argv: list[str] | None = None) -> int:
         received.append(signum)  # own, so only the sweep can tell them to write last.pt; they would run on unseen)
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, on_sigterm)
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
         futures = [pool.submit(sweep.execute, r) for r in todo]
         for future in as_completed(futures):
@@ -654,6 +654,8 @@ def main(argv: list[str] | None = None) -> int:
                 r.status = "not started"
         print_summary(runs)
         return 128 + (received[0] if received else signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGTERM, previous)  # main() may run inside another program (the tests call it)
     pool.shutdown()
     print_summary(runs)
     failed = [r for r in runs if r.status == "failed"]
