@@ -65,13 +65,18 @@ def gemm_gflops(threads: int, size: int = 1024, repeats: int = 10) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--script", default="reparam_ppo_carracing.py")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--updates", type=int, default=3, help="timed one-epoch updates per round and thread count")
-    cli = parser.parse_args()
+    cli = parser.parse_args(argv)
+    for name, value in (("threads", min(cli.threads)), ("rounds", cli.rounds), ("updates", cli.updates)):
+        if value < 1:
+            parser.error(f"--{name} must be >= 1")
+    if not (ROOT / cli.script).is_file():
+        parser.error(f"--script: no such training script: {cli.script}")
 
     module = load_script(ROOT / cli.script)
     args = module.Args()
@@ -88,7 +93,7 @@ def main() -> None:
     flops = counter.get_total_flops()
     per_update = args.num_minibatches
     print(
-        f"{cli.script}: {flops / per_update / 1e9:.3f} GFLOP per minibatch step ({args.batch_size} samples in "
+        f"{cli.script}: {flops / per_update / 1e9:.4g} GFLOP per minibatch step ({args.batch_size} samples in "
         f"{per_update} minibatches; the script's update of {args.batch_size} env steps is {epochs} epochs of them)"
     )
     print("| round | threads | ms per minibatch step | GFLOPS | GEMM 1024^3 GFLOPS | ratio | update s per 1000 env steps |")

@@ -909,3 +909,31 @@ def test_sweep_status_reads_the_run_directories(tmp_path, capsys):
     assert rows["walker__reparam__3"][0] == "failed" and "non-finite loss" in rows["walker__reparam__3"][1]
     assert rows["walker__reparam__4"] == ["running", "step 7000/1000000"]
     assert rows["walker__reparam__5"][0] == "not" and rows["walker__reparam__5"][1].strip() == "started"
+
+
+# -- bench_update ---------------------------------------------------------------------------------------------------
+def test_bench_update_counts_the_updates_arithmetic_and_refuses_bad_values(capsys):
+    """The walker's update: per sample, each Linear layer's forward and weight gradient cost 2 * in * out FLOPs and
+    its input gradient as much again, except the first layers', whose input (the observation) needs none; actor
+    27-64-64-4 and critic 27-64-64-1 give 64 896 FLOPs per sample, 1000 samples in 16 minibatches."""
+    bench, threads = load_script(ROOT / "experiments" / "bench_update.py"), torch.get_num_threads()
+    try:
+        bench.main(["--script", "reparam_ppo_walker.py", "--threads", "1", "--rounds", "2", "--updates", "1"])
+    finally:
+        torch.set_num_threads(threads)
+    lines = capsys.readouterr().out.splitlines()
+    layers = {"actor": [(27, 64), (64, 64), (64, 4)], "critic": [(27, 64), (64, 64), (64, 1)]}
+    per_sample = sum(2 * i * o * (2 if k == 0 else 3) for net in layers.values() for k, (i, o) in enumerate(net))
+    assert per_sample == 64896
+    assert lines[0].startswith(f"reparam_ppo_walker.py: {per_sample * 1000 / 16 / 1e9:.4g} GFLOP per minibatch step")
+    rows = [line.split(" | ") for line in lines[3:]]
+    assert [(r[0], r[1]) for r in rows] == [("| 1", "1"), ("| 2", "1")] and all(float(r[3]) > 0 for r in rows)
+    for bad, needle in (
+        (["--threads", "0"], "--threads must be >= 1"),
+        (["--rounds", "0"], "--rounds must be >= 1"),
+        (["--script", "no_such.py"], "--script: no such training script: no_such.py"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            bench.main(bad)
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and needle in err.splitlines()[-1], err
