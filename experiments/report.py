@@ -475,7 +475,9 @@ def curve_stats(curves: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     return steps, mean, sem, count
 
 
-def build(grid: dict, envs_wanted, methods_wanted, seeds_wanted, n_boot: int, boot_seed: int, warnings: list) -> dict:
+def build(grid, envs_wanted, methods_wanted, seeds_wanted, n_boot: int, boot_seed: int, warnings: list, outside: list):
+    """The report's summary per env; ``warnings`` about what it covers, ``outside`` naming the runs it leaves out
+    (printed, not written: a run landing outside --methods or --seeds must not make a committed report stale)."""
     summary = {}
     for env in envs_wanted or sorted(grid):
         found = grid.get(env, {})
@@ -483,15 +485,15 @@ def build(grid: dict, envs_wanted, methods_wanted, seeds_wanted, n_boot: int, bo
             warnings.append(f"{env}: no results found")
             continue
         if methods_wanted:
-            outside = sorted(m for m in found if m not in methods_wanted)
-            if outside:
-                warnings.append(f"{env}: ignored the runs of methods outside --methods: {', '.join(outside)}")
+            others = sorted(m for m in found if m not in methods_wanted)
+            if others:
+                outside.append(f"{env}: ignored the runs of methods outside --methods: {', '.join(others)}")
         methods = method_order(env, methods_wanted or found)
         seeds = sorted(seeds_wanted) if seeds_wanted else sorted(set().union(*(found[m] for m in methods if m in found)))
         if seeds_wanted:
-            outside = sorted({s for m in methods for s in found.get(m, {}) if s not in seeds_wanted})
-            if outside:
-                warnings.append(f"{env}: ignored the runs of seeds outside --seeds: {outside}")
+            others = sorted({s for m in methods for s in found.get(m, {}) if s not in seeds_wanted})
+            if others:
+                outside.append(f"{env}: ignored the runs of seeds outside --seeds: {others}")
         rows = [method_stats(env, m, found.get(m, {}), seeds, n_boot, boot_seed, warnings) for m in methods]
         for row in rows:
             if row["missing_seeds"]:
@@ -965,9 +967,10 @@ def parse_args(argv):
 def generate(args, out: Path, envs_wanted, methods, seeds) -> int:
     """Every table and figure of the report, written to ``out``; 1 when no results.json is usable."""
     warnings: list[str] = []
+    outside: list[str] = []
     grid = load_runs([Path(d) for d in args.runs_dir], warnings)
-    summary = build(grid, envs_wanted, methods, seeds, args.bootstrap, args.bootstrap_seed, warnings)
-    for w in warnings:
+    summary = build(grid, envs_wanted, methods, seeds, args.bootstrap, args.bootstrap_seed, warnings, outside)
+    for w in outside + warnings:
         print(f"report: warning: {w}", file=sys.stderr)
     if not summary:
         print(f"report: error: no usable results.json below {' '.join(args.runs_dir)}", file=sys.stderr)

@@ -201,6 +201,18 @@ def test_report_expected_grid_and_aliases(synthetic, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "outside --methods: vanilla" in err and "walker/sprl: 0/4 seeds" in err
     assert not list(tmp_path.glob("*.png"))
+    doc = (tmp_path / "report.md").read_text()  # what it covers is in the report; what it leaves out is not
+    assert "walker/sprl: 0/4 seeds" in doc and "outside --methods" not in doc and "outside --seeds" not in doc
+
+    # so a run that lands outside --methods or --seeds leaves a committed report as it is (CI's --check passes)
+    flags = ["--methods", "reparam,reparam-r,sprl", "--seeds", "1-4", "--no-figures", "--bootstrap", "200"]
+    assert report.main([str(root), "--out", str(tmp_path), *flags]) == 0
+    write_run(root / "elsewhere", "manual", 1, 0.0, 70.0)
+    write_run(root / "elsewhere", "reparam", 9, 0.0, 80.0)
+    capsys.readouterr()
+    assert report.main([str(root), "--out", str(tmp_path), *flags, "--check"]) == 0, capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "outside --methods: manual, vanilla" in err and "outside --seeds: [9]" in err
 
 
 def test_report_readme_block_and_check(synthetic, tmp_path, capsys):
