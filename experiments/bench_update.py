@@ -15,7 +15,6 @@ get without doing less arithmetic; ``docs/performance.md`` has the numbers.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 import time
@@ -30,14 +29,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
-import envs  # noqa: E402, F401  (registers the environments)
-
-
-def load_script(path: Path):
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+import envs  # noqa: E402
+from experiments.bench_training import load_script  # noqa: E402
 
 
 def synthetic_batch(obs_space, action_space, n: int, seed: int = 0):
@@ -84,7 +77,7 @@ def main(argv: list[str] | None = None) -> None:
     args.batch_size, args.update_epochs = args.num_envs * args.num_steps, 1
     env = gym.make(args.env_id)
     torch.manual_seed(0)
-    agent = module.Agent(env.observation_space, env.action_space)
+    agent = envs.script_agent(module, args, env.observation_space, env.action_space)  # as the script's main builds it
     env.close()
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
     batch = synthetic_batch(env.observation_space, env.action_space, args.batch_size)
