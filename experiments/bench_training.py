@@ -3,7 +3,7 @@
     python experiments/bench_training.py --script reparam_ppo_walker.py [--steps 20000]
     python experiments/bench_training.py --script reparam_ppo_carracing.py --steps 5000
     python experiments/bench_training.py --torch-threads 2     # other flags go to the script
-    python experiments/bench_training.py --script reparam_ppo_carracing.py --steps 5000 --variants "" "--bf16" \
+    python experiments/bench_training.py --script reparam_ppo_carracing.py --steps 5000 --variants "" --bf16 \
         --repeats 2 --eval-seconds                              # fp32 vs bf16, interleaved: A B A B
 
 1. Raw: the script's ``make_env`` in the script's default vector env (sync or async as the script defaults),
@@ -116,14 +116,31 @@ def compare(cli, script: Path, module) -> None:
         print(line + (f" {med(row['eval']):9.1f}" if cli.eval_seconds else ""))
 
 
+OWN_FLAGS = ("--script", "--steps", "--eval-seconds", "--repeats", "-h", "--help")
+
+
+def split_variants(argv: list[str]) -> tuple[list[str], list[str] | None]:
+    """Take ``--variants A B ...`` out of ``argv``: each following word up to the next flag of this benchmark is one
+    variant, even where it starts with a dash (``--variants "" --bf16``), which argparse would read as a flag."""
+    if "--variants" not in argv:
+        return argv, None
+    i = argv.index("--variants")
+    j = i + 1
+    while j < len(argv) and argv[j].split("=")[0] not in OWN_FLAGS + ("--variants",):
+        j += 1
+    return argv[:i] + argv[j:], argv[i + 1 : j]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--script", default="reparam_ppo_walker.py")
     parser.add_argument("--steps", type=int, default=20000)
     parser.add_argument("--eval-seconds", action="store_true", help="also time one default evaluation (E_eval)")
-    parser.add_argument("--variants", nargs="+", default=None, help='flag sets to compare, e.g. "" "--bf16"')
+    parser.add_argument("--variants", nargs="*", help='flag sets to compare, e.g. "" --bf16 (taken out of argv first)')
     parser.add_argument("--repeats", type=int, default=2, help="rounds of --variants (default 2)")
-    cli, script_args = parser.parse_known_args()  # anything else is passed to the script, e.g. --torch-threads 2
+    argv, variants = split_variants(sys.argv[1:])
+    cli, script_args = parser.parse_known_args(argv)  # anything else is passed to the script, e.g. --torch-threads 2
+    cli.variants = variants
     script = ROOT / cli.script
     module = load_script(script)
     args = module.Args()
@@ -131,8 +148,10 @@ def main() -> None:
         parser.error(f"--steps must be at least one update ({args.num_envs * args.num_steps})")
 
     if cli.variants is not None:
-        if cli.repeats < 1 or script_args:
-            parser.error("--variants: --repeats must be >= 1, and the script flags go inside the variants")
+        if not cli.variants or cli.repeats < 1 or script_args:
+            parser.error(
+                "--variants: name at least one flag set, --repeats must be >= 1, and the script flags go inside the variants"
+            )
         return compare(cli, script, module)
     raw = raw_throughput(module, cli.steps)
     results, wall = train_once(script, cli.steps, script_args)

@@ -949,3 +949,17 @@ def test_bench_update_counts_the_updates_arithmetic_and_refuses_bad_values(capsy
             bench.main(bad)
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and needle in err.splitlines()[-1], err
+
+
+# -- bench_training -------------------------------------------------------------------------------------------------
+def test_bench_training_takes_variants_that_start_with_a_dash():
+    """argparse reads a lone "--bf16" as an unknown flag, which would compare the defaults with themselves."""
+    split = load_script(ROOT / "experiments" / "bench_training.py").split_variants
+    argv = ["--script", "reparam_ppo_carracing.py", "--variants", "", "--bf16", "--bf16 --torch-threads 1", "--repeats", "2"]
+    assert split(argv) == (
+        ["--script", "reparam_ppo_carracing.py", "--repeats", "2"],
+        ["", "--bf16", "--bf16 --torch-threads 1"],
+    )
+    assert split(["--variants", "--bf16", "--steps=5000"]) == (["--steps=5000"], ["--bf16"])
+    assert split(["--steps", "5000", "--torch-threads", "2"]) == (["--steps", "5000", "--torch-threads", "2"], None)
+    assert split(["--variants"]) == ([], [])  # main refuses an empty list by name
