@@ -318,6 +318,20 @@ def selection(run: dict) -> tuple[float, float, float]:
     )
 
 
+LATE_WINDOW = 100_000  # the per-run table's late median: the evaluations of a run's last 100k steps
+
+
+def late_median(run: dict, window: int = LATE_WINDOW) -> float:
+    """Median E_eval mean of the evaluations in the run's last ``window`` steps (those after its last evaluation's
+    step minus ``window``: 10 at the default --eval-freq of 10k); NaN without evaluations. A policy that collapsed
+    after its best evaluation shows here, where best.pt hides it."""
+    curve = run.get("eval_curve") or []
+    if not curve:
+        return math.nan
+    end = curve[-1][0]
+    return float(np.median([mean for step, mean, _ in curve if step > end - window]))
+
+
 def method_stats(env: str, method: str, by_seed: dict, expected_seeds: list, n_boot: int, boot_seed: int, warnings: list):
     seeds = sorted(s for s in by_seed if s in expected_seeds)
     runs = [by_seed[s] for s in seeds]
@@ -329,7 +343,9 @@ def method_stats(env: str, method: str, by_seed: dict, expected_seeds: list, n_b
         "missing_seeds": missing,
         "n_expected": len(expected_seeds),
         "per_seed": {
-            str(s): {k: r["test"].get(k) for k in ("mean", "std", "iqm", "n")} | {"train_time_min": r["train_time_s"] / 60}
+            str(s): {k: r["test"].get(k) for k in ("mean", "std", "iqm", "n")}
+            | {"train_time_min": r["train_time_s"] / 60, "commit": str(r.get("git_commit"))[:7]}
+            | dict(zip(("best_step_k", "eval_best", "eval_last"), selection(r)), eval_late_median=late_median(r))
             for s, r in zip(seeds, runs)
         },
     }
@@ -645,6 +661,24 @@ def selection_table(env: str, s: dict):
         cells = [fmt(sel["best_step_k"], "{:.0f}"), fmt(sel["eval_best"]), fmt(row["mean"])]
         rows.append([row_label(row), *cells, fmt(sel["eval_best"] - row["mean"], "{:+.1f}"), fmt(sel["eval_last"])])
     return caption, header, rows, first_ablation(env, s)
+
+
+def runs_table(env: str, s: dict):
+    """One row per run: how its best.pt was chosen, what it did late in training, and its test."""
+    caption = (
+        f"{ENV_TITLES.get(env, env)}: every run. Best step and E_eval of best.pt: the evaluation that chose the weights "
+        f"the protocol tests; late median: the median E_eval mean over the run's last {LATE_WINDOW // 1000}k steps "
+        "(10 evaluations at the default --eval-freq), far below the best where the policy fell apart after it, which "
+        f"best.pt hides; test: best.pt on E_test, mean ± standard deviation over episodes. {episodes_note(s)}."
+    )
+    header = ["method", "seed", "commit", "best step (k)", "E_eval of best.pt", "late median E_eval", "test of best.pt"]
+    rows = []
+    for row in s["rows"]:
+        for seed in row["seeds"]:
+            r = row["per_seed"][str(seed)]
+            cells = [r["commit"], fmt(r["best_step_k"], "{:.0f}"), fmt(r["eval_best"]), fmt(r["eval_late_median"])]
+            rows.append([row["label"], str(seed), *cells, pm(r["mean"], r["std"])])
+    return caption, header, rows, None
 
 
 METRICS_NOTE = {  # how our metric columns relate to the paper's (docs/envs.md defines ours)
@@ -995,6 +1029,7 @@ def generate(args, out: Path, envs_wanted, methods, seeds) -> int:
             f"orderings_{env}": orderings_table(env, s, args.bootstrap, args.bootstrap_seed),
             f"paired_{env}": paired_table(env, s, args.bootstrap, args.bootstrap_seed),
             f"selection_{env}": selection_table(env, s),
+            f"runs_{env}": runs_table(env, s),
         }
         for name, (caption, header, rows, first_ablation) in tables.items():
             md = markdown(caption, header, rows, first_ablation)

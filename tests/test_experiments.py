@@ -460,6 +460,22 @@ def test_report_selection_table(synthetic, tmp_path):
     assert md_row(tmp_path / "selection_walker.md", "Reparam")[1:] == ["3", "40.0", "153.8", "-113.8", "40.0"]
 
 
+def test_report_runs_table_shows_a_collapse_that_best_pt_hides(synthetic, tmp_path):
+    """A run that peaks at 300k and falls apart: its late median takes only the last 100k steps' evaluations."""
+    curve = [[k * 100_000, float(m), 1.0] for k, m in enumerate([0, 100, 500, 400, 300, 50, 40, 30, 20, 10, -10], 0)]
+    assert report.late_median({"eval_curve": curve}) == -10.0  # only 1M's: 900k is not inside the last 100k steps
+    fine = [[s * 10_000, 200.0 + s, 1.0] for s in range(1, 101)]
+    assert report.late_median({"eval_curve": fine}) == pytest.approx(295.5)  # 291..300: the last 10 of 10k-spaced ones
+    assert math.isnan(report.late_median({"eval_curve": []}))
+    summary = run_report(synthetic, tmp_path, "--no-figures")
+    per_seed = next(r for r in summary["envs"]["walker"]["rows"] if r["method"] == "reparam")["per_seed"]
+    assert per_seed["2"]["eval_late_median"] == 30.0 and per_seed["2"]["best_step_k"] == 3.0  # 20, 30, 40 at 1k-3k
+    cells = md_row(tmp_path / "runs_walker.md", "Reparam")  # the first of its three rows: seed 1
+    assert cells[1] == "1" and cells[3:6] == ["3", "30.0", "20.0"] and cells[6].startswith(f"{per_seed['1']['mean']:.1f} ± ")
+    rows = [line for line in (tmp_path / "runs_walker.md").read_text().splitlines() if line.startswith("| ")]
+    assert [r.split("|")[2].strip() for r in rows[1:]] == ["1", "2", "1", "2", "3"]  # the paper's order: Vanilla first
+
+
 def test_report_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         report.main([str(tmp_path), "--out", str(tmp_path / "o"), "--methods", "reparam,nope"])
