@@ -367,8 +367,8 @@ def method_stats(env: str, method: str, by_seed: dict, expected_seeds: list, n_b
         warnings.append(f"{env}/{method}: {lacking} run(s) without test episodes, left out of the CI")
     out["episodes"] = int(sum(x.size for x in with_episodes))
     out["by_param"] = returns_by_param(env, runs)
-    picked = [selection(r) for r in runs]
-    out["selection"] = {k: _mean(v[i] for v in picked) for i, k in enumerate(("best_step_k", "eval_best", "eval_last"))}
+    picked = out["per_seed"].values()  # each run's selection(), taken once above
+    out["selection"] = {k: _mean(p[k] for p in picked) for k in ("best_step_k", "eval_best", "eval_last")}
     if with_episodes:
         rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{method}".encode()]))
         _, out["ci_low"], out["ci_high"] = bootstrap_iqm(with_episodes, n_boot=n_boot, rng=rng)

@@ -969,7 +969,7 @@ def test_bench_update_counts_the_updates_arithmetic_and_refuses_bad_values(capsy
 
 # -- bench_training -------------------------------------------------------------------------------------------------
 def test_bench_training_takes_variants_that_start_with_a_dash():
-    """argparse reads a lone "--bf16" as an unknown flag, which would compare the defaults with themselves."""
+    """argparse reads a lone "--bf16" as an unknown flag, and the documented fp32-against-bf16 command was refused."""
     split = load_script(ROOT / "experiments" / "bench_training.py").split_variants
     argv = ["--script", "reparam_ppo_carracing.py", "--variants", "", "--bf16", "--bf16 --torch-threads 1", "--repeats", "2"]
     assert split(argv) == (
