@@ -13,7 +13,6 @@ import torch
 import torch.nn as nn
 import torch.optim as optim
 import tyro
-from torch.distributions.beta import Beta
 from torch.distributions.normal import Normal
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # `python baselines/x.py`: envs/ is one up
@@ -77,10 +76,6 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """the maximum norm for the gradient clipping"""
     target_kl: Optional[float] = None
     """the target KL divergence threshold"""
-    policy: Literal["gaussian", "tanh-mean", "beta"] = "gaussian"
-    """the action distribution: gaussian (clipped to the box, the paper's PPO), tanh-mean (mean in [-1, 1]) or beta"""
-    norm_reward: bool = False
-    """if toggled, rewards are divided by the running std of the discounted return (SB3's VecNormalize)"""
     bf16: bool = False
     """if toggled, the Nature CNN runs in bfloat16 (autocast; weights and optimizer state stay fp32; docs/performance.md)"""
 
@@ -115,24 +110,16 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
     return layer
 
 
-BETA_EPS = 1e-6  # --policy beta: u is kept in [BETA_EPS, 1 - BETA_EPS]
-
-
 # === end of shared block 1 ===
 
 
 class MLPAgent(nn.Module):
-    """MLP actor-critic on concat(x, psi); psi is a separate input so that V(x, psi) is differentiable in psi.
+    """MLP actor-critic on concat(x, psi); psi is a separate input so that V(x, psi) is differentiable in psi. The
+    policy is a diagonal Normal, its samples clipped to the action box by the env step (the paper's PPO)."""
 
-    policy "gaussian": a diagonal Normal, its samples clipped to the action box by the env step (the paper's PPO);
-    "beta": a Beta(alpha, beta) per action dimension on u in (0, 1), action = low + u * (high - low): every sample
-    and the mean lie in the box (alpha, beta >= 1: unimodal); "tanh-mean": the Gaussian with its mean tanh(.) in
-    [-1, 1], so that no update can carry the mean to where every sample clips to the same action."""
-
-    def __init__(self, obs_space, action_space, policy="gaussian"):
+    def __init__(self, obs_space, action_space):
         super().__init__()
         in_dim, act_dim = obs_space["state"].shape[0] + obs_space["params"].shape[0], action_space.shape[0]
-        self.policy = policy
         self.critic = nn.Sequential(
             layer_init(nn.Linear(in_dim, 64)),
             nn.Tanh(),
@@ -140,32 +127,21 @@ class MLPAgent(nn.Module):
             nn.Tanh(),
             layer_init(nn.Linear(64, 1), std=1.0),
         )
-        self.actor_mean = nn.Sequential(  # gaussian: the mean; beta: the (alpha, beta) logits
+        self.actor_mean = nn.Sequential(
             layer_init(nn.Linear(in_dim, 64)),
             nn.Tanh(),
             layer_init(nn.Linear(64, 64)),
             nn.Tanh(),
-            layer_init(nn.Linear(64, act_dim * (2 if policy == "beta" else 1)), std=0.01),
+            layer_init(nn.Linear(64, act_dim), std=0.01),
         )
-        if policy == "beta":
-            self.register_buffer("act_low", torch.as_tensor(action_space.low, dtype=torch.float32))
-            self.register_buffer("act_width", torch.as_tensor(action_space.high - action_space.low, dtype=torch.float32))
-        else:
-            self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
 
     def get_value(self, x, psi):
         return self.critic(torch.cat([x, psi], 1))
 
     def get_action_and_value(self, x, psi, action=None):
         h = torch.cat([x, psi], 1)
-        if self.policy == "beta":
-            probs = Beta(*(nn.functional.softplus(self.actor_mean(h)) + 1.0).chunk(2, 1), validate_args=False)
-            u = probs.sample() if action is None else (action - self.act_low) / self.act_width
-            u = u.clamp(BETA_EPS, 1 - BETA_EPS)  # a float32 sample may round to 0 or 1, where log_prob is infinite
-            return self.act_low + u * self.act_width, probs.log_prob(u).sum(1), probs.entropy().sum(1), self.critic(h)
         action_mean = self.actor_mean(h)
-        if self.policy == "tanh-mean":
-            action_mean = torch.tanh(action_mean)
         # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
         probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
         if action is None:
@@ -174,25 +150,17 @@ class MLPAgent(nn.Module):
 
     def act(self, x, psi):
         """The deterministic policy (mean action) used in evaluation."""
-        out = self.actor_mean(torch.cat([x, psi], 1))
-        if self.policy == "beta":
-            alpha, beta = (nn.functional.softplus(out) + 1.0).chunk(2, 1)
-            return self.act_low + alpha / (alpha + beta) * self.act_width
-        return torch.tanh(out) if self.policy == "tanh-mean" else out
+        return self.actor_mean(torch.cat([x, psi], 1))
 
 
 class CNNAgent(nn.Module):
     """Multi-input actor-critic (paper §4.1 and Appendix A): a Nature CNN on the image and a small MLP on psi,
     concatenated, then actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi.
+    The policy is a diagonal Normal, its samples clipped to the action box by the env step (the paper's PPO)."""
 
-    policy "gaussian": a diagonal Normal, its samples clipped to the action box by the env step (the paper's PPO);
-    "beta": a Beta(alpha, beta) per action dimension on u in (0, 1), action = low + u * (high - low): every sample
-    and the mean lie in the box (alpha, beta >= 1: unimodal); "tanh-mean": the Gaussian with its mean tanh(.) in
-    [-1, 1], so that no update can carry the mean to where every sample clips to the same action."""
-
-    def __init__(self, obs_space, action_space, bf16=False, policy="gaussian"):
+    def __init__(self, obs_space, action_space, bf16=False):
         super().__init__()
-        self.bf16, self.policy = bf16, policy
+        self.bf16 = bf16
         h, w, c = obs_space["image"].shape
         psi_dim, act_dim = obs_space["params"].shape[0], action_space.shape[0]
         self.cnn = nn.Sequential(
@@ -209,14 +177,9 @@ class CNNAgent(nn.Module):
         self.cnn.append(layer_init(nn.Linear(n_flat, 512)))
         self.cnn.append(nn.ReLU())
         self.psi_mlp = nn.Sequential(layer_init(nn.Linear(psi_dim, 64)), nn.Tanh(), layer_init(nn.Linear(64, 64)), nn.Tanh())
-        out = act_dim * (2 if policy == "beta" else 1)  # gaussian: the mean; beta: the (alpha, beta) logits
-        self.actor_mean = layer_init(nn.Linear(512 + 64, out), std=0.01)
+        self.actor_mean = layer_init(nn.Linear(512 + 64, act_dim), std=0.01)
         self.critic = layer_init(nn.Linear(512 + 64, 1), std=1.0)
-        if policy == "beta":
-            self.register_buffer("act_low", torch.as_tensor(action_space.low, dtype=torch.float32))
-            self.register_buffer("act_width", torch.as_tensor(action_space.high - action_space.low, dtype=torch.float32))
-        else:
-            self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
 
     def features(self, x, psi):
         """x: uint8 images (N, 96, 96, 3), scaled to [0, 1] here so that the buffer stays uint8. With bf16 the CNN
@@ -230,14 +193,7 @@ class CNNAgent(nn.Module):
 
     def get_action_and_value(self, x, psi, action=None):
         h = self.features(x, psi)
-        if self.policy == "beta":
-            probs = Beta(*(nn.functional.softplus(self.actor_mean(h)) + 1.0).chunk(2, 1), validate_args=False)
-            u = probs.sample() if action is None else (action - self.act_low) / self.act_width
-            u = u.clamp(BETA_EPS, 1 - BETA_EPS)  # a float32 sample may round to 0 or 1, where log_prob is infinite
-            return self.act_low + u * self.act_width, probs.log_prob(u).sum(1), probs.entropy().sum(1), self.critic(h)
         action_mean = self.actor_mean(h)
-        if self.policy == "tanh-mean":
-            action_mean = torch.tanh(action_mean)
         # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
         probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
         if action is None:
@@ -246,18 +202,14 @@ class CNNAgent(nn.Module):
 
     def act(self, x, psi):
         """The deterministic policy (mean action) used in evaluation."""
-        out = self.actor_mean(self.features(x, psi))
-        if self.policy == "beta":
-            alpha, beta = (nn.functional.softplus(out) + 1.0).chunk(2, 1)
-            return self.act_low + alpha / (alpha + beta) * self.act_width
-        return torch.tanh(out) if self.policy == "tanh-mean" else out
+        return self.actor_mean(self.features(x, psi))
 
 
 def make_agent(args, obs_space, action_space):
     """The walker's MLP or CarRacing's multi-input CNN, as in reparam_ppo_walker.py / reparam_ppo_carracing.py."""
     if args.env == "carracing":
-        return CNNAgent(obs_space, action_space, bf16=args.bf16, policy=args.policy)
-    return MLPAgent(obs_space, action_space, policy=args.policy)
+        return CNNAgent(obs_space, action_space, bf16=args.bf16)
+    return MLPAgent(obs_space, action_space)
 
 
 # === the curriculum: domain randomisation (paper baseline "Random Sampling") ===
@@ -439,7 +391,6 @@ def main(args):
     rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)
     dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
-    reward_scale = envs.RewardScale(args.num_envs, args.gamma, args.norm_reward)  # off: the rewards as they are
 
     # TRY NOT TO MODIFY: start the game (or rebuild it exactly from the checkpoint)
     global_step, start_iteration, progress = 0, 1, {"eval_curve": [], "curriculum_curve": [], "best": None, "train_time": 0.0}
@@ -451,7 +402,6 @@ def main(args):
         next_obs = envs.restore_checkpoint(ckpt, **models, device=device)
         global_step, start_iteration, progress = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["progress"]
         queued = np.array(ckpt["queued"])
-        reward_scale.load_state_dict(ckpt.get("reward_scale"))
     episode_x0 = [next_obs[obs_key][i].copy() for i in range(args.num_envs)] if ckpt is None else ckpt["episode_x0"]  # SPRL
     next_done = torch.zeros(args.num_envs).to(device)
     # the phase totals live in progress, so last.pt keeps them and a resumed run goes on adding to them
@@ -490,7 +440,6 @@ def main(args):
             next_obs, reward, terminations, truncations, infos = vec.step(np.clip(action.cpu().numpy(), act_low, act_high))
             timer.lap("env")
             next_done_np = np.logical_or(terminations, truncations)
-            reward = reward_scale(reward, next_done_np)  # before the bootstrap: V is in the scaled units
             reward = bootstrap_truncations(reward, terminations, truncations, infos, agent, args.gamma, obs_key, device)
             rewards[step] = torch.as_tensor(reward, device=device).view(-1)
             next_done = torch.as_tensor(next_done_np, dtype=torch.float32, device=device)
@@ -564,7 +513,7 @@ def main(args):
         progress["train_time"] = train_time_before + time.time() - start_time
         if iteration % args.checkpoint_freq == 0 or is_last or stop_requested:
             loop = {"global_step": global_step, "iteration": iteration, "progress": progress, "queued": queued.tolist()}
-            loop.update(eval_pending=eval_pending, reward_scale=reward_scale.state_dict())
+            loop["eval_pending"] = eval_pending  # a stop cut this step's E_eval short: the resumed run does it first
             loop["episode_x0"] = episode_x0  # SPRL: the first observation of each env's running episode
             envs.save_checkpoint(os.path.join(run_dir, "last.pt"), args=args, **models, **loop)
         if stop_requested:  # at the last update too: the final test is then the resumed run's

@@ -20,6 +20,7 @@ from envs.base import ENV_IDS, OBS_KEYS, UsageError, leave_signals_to_parent, sa
 from envs.carracing import CarRacingObstacles
 from envs.checkpoints import (
     checkpoint_note,
+    current_args,
     load_checkpoint,
     restore_checkpoint,
     resume_args,
@@ -33,7 +34,6 @@ from envs.replay import EpisodeReplay
 from envs.results import ResultsError, git_commit, read_results, write_results
 from envs.training import (
     PhaseTimer,
-    RewardScale,
     RunArgs,
     check_args,
     default_signals,
@@ -57,7 +57,8 @@ __all__ = ["ENV_IDS", "OBS_KEYS", "BipedalWalkerTerrain", "CarRacingObstacles", 
 __all__ += ["ResultsError", "aggregate", "eval_set", "evaluate", "git_commit", "iqm", "read_results", "test_set"]
 __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agent", "evaluate_during_training"]
 __all__ += ["record_gif", "final_test", "resume_args", "EvaluationStopped"]
+__all__ += ["current_args"]
 __all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint", "script_agent"]
-__all__ += ["PhaseTimer", "RewardScale", "RunArgs", "UsageError", "check_args", "default_signals", "open_run"]
+__all__ += ["PhaseTimer", "RunArgs", "UsageError", "check_args", "default_signals", "open_run"]
 __all__ += ["print_progress"]
 __all__ += ["leave_signals_to_parent", "machine", "note_machine", "run_script", "stop_on_signals"]

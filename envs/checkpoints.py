@@ -22,6 +22,25 @@ def load_checkpoint(path) -> dict:
         raise UsageError(f"cannot read checkpoint {path}: {type(e).__name__}: {e}") from None
 
 
+# options that earlier versions had, each with the value that is now the only behaviour: a checkpoint saved with it
+# loads, one saved with another value is refused by name (the Beta and tanh-mean policies and reward scaling were
+# screened on CarRacing and left: docs/design.md; the commit named below is the last that has them)
+RETIRED_OPTIONS = {"policy": "gaussian", "norm_reward": False}
+RETIRED_AFTER = "ca36158"
+
+
+def current_args(saved: dict, what: str) -> dict:
+    """A checkpoint's saved arguments without the options this version no longer has (:data:`RETIRED_OPTIONS`);
+    a ``UsageError`` naming the option where the run used what this version cannot do."""
+    for name, only in RETIRED_OPTIONS.items():
+        if name in saved and saved[name] != only:
+            flag = "--" + name.replace("_", "-") + ("" if isinstance(only, bool) else f" {saved[name]}")
+            raise UsageError(
+                f"{what} was trained with {flag}, which this version no longer has (commit {RETIRED_AFTER} has it)"
+            )
+    return {k: v for k, v in saved.items() if k not in RETIRED_OPTIONS}
+
+
 def resume_args(args, args_class):
     """A resumed run (``args.resume``) continues in its own directory with its saved arguments, and with
     ``--total-timesteps`` where given (the run is extended or shortened); a new run gets the paper's 1M steps
@@ -40,7 +59,7 @@ def resume_args(args, args_class):
         overrides = {"resume": args.resume, "runs_dir": runs_dir, "run_name": run_name}
         if args.total_timesteps is not None:
             overrides["total_timesteps"] = args.total_timesteps
-        args = args_class(**{**ckpt["args"], **overrides})
+        args = args_class(**{**current_args(ckpt["args"], args.resume), **overrides})
         print(f"resumed {args.resume} at step {ckpt['global_step']}", flush=True)
     if args.total_timesteps is None:
         args.total_timesteps = 1_000_000
@@ -91,4 +110,4 @@ def script_agent(script, args, obs_space, action_space):
     if hasattr(script, "make_agent"):
         return script.make_agent(args, obs_space, action_space)
     options = {"bf16": args.bf16} if hasattr(args, "bf16") else {}  # the CarRacing CNN's option
-    return script.Agent(obs_space, action_space, **options, policy=args.policy)
+    return script.Agent(obs_space, action_space, **options)

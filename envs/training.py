@@ -185,38 +185,6 @@ def default_signals() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
-class RewardScale:
-    """``--norm-reward``: each reward divided by the running standard deviation of the discounted return of its env
-    (as Stable-Baselines3's ``VecNormalize(norm_reward=True)``), then clipped to [-clip, clip]; the returns start
-    again at each episode's end. Disabled, it hands the rewards back unchanged. Its state goes into last.pt, so a
-    resumed run scales as the uninterrupted one does."""
-
-    def __init__(self, num_envs: int, gamma: float, enabled: bool, clip: float = 10.0, eps: float = 1e-8):
-        self.enabled, self.gamma, self.clip, self.eps = enabled, gamma, clip, eps
-        self.returns = np.zeros(num_envs)
-        self.mean, self.var, self.count = 0.0, 1.0, 1e-4  # the running moments of the discounted returns
-
-    def __call__(self, reward, done):
-        if not self.enabled:
-            return reward
-        self.returns = self.returns * self.gamma + reward
-        batch_mean, batch_var, n = float(self.returns.mean()), float(self.returns.var()), len(self.returns)
-        delta, total = batch_mean - self.mean, self.count + n  # the parallel update of a mean and a variance
-        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
-        self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
-        scaled = np.clip(reward / np.sqrt(self.var + self.eps), -self.clip, self.clip)
-        self.returns[np.asarray(done, dtype=bool)] = 0.0
-        return scaled
-
-    def state_dict(self) -> dict:
-        return {"returns": self.returns.tolist(), "mean": self.mean, "var": self.var, "count": self.count}
-
-    def load_state_dict(self, state: dict | None) -> None:
-        if state is not None:  # None: a last.pt written before --norm-reward existed (nothing to restore)
-            self.returns = np.array(state["returns"], dtype=np.float64)
-            self.mean, self.var, self.count = state["mean"], state["var"], state["count"]
-
-
 class PhaseTimer:
     """Wall time per phase of the loop: ``lap(name)`` adds the time since the previous lap to ``totals[name]``;
     ``lap()`` only restarts the clock. ``totals``: a dict to add to (a resumed run's, from its checkpoint), which

@@ -160,10 +160,6 @@ def main(argv=None) -> int:
         if bad:
             raise envs.UsageError(f"--terms: unknown {', '.join(bad)} (choose from {', '.join(TERMS)})")
         agent, name, module, args, ckpt = load_run(cli.checkpoint)
-        if getattr(args, "policy", "gaussian") != "gaussian":
-            raise envs.UsageError(
-                f"{cli.checkpoint}: the probe's exact KL is the Gaussian policy's, not --policy {args.policy}"
-            )
         steps = args.batch_size if cli.steps is None else cli.steps
         epochs = args.update_epochs if cli.epochs is None else cli.epochs
         if cli.clip_vloss != "run":

@@ -150,22 +150,17 @@ def test_value_loss_is_sb3_scale(rp, tmp_path, monkeypatch):
     assert grads[0].item() == pytest.approx(-2 * vf_coef * mean_adv, rel=1e-4)
 
 
-@pytest.mark.parametrize("policy", ["gaussian", "beta"])
-def test_ppo_learns_the_tiny_task(rp, tmp_path, policy):
+def test_ppo_learns_the_tiny_task(rp, tmp_path):
     """~2200 episodes (64 updates of 128 steps). Measured (seeds 0-9): the mean return of the first / last 20% of the
     episodes rises from -2.2 .. -2.5 to -0.5 .. -0.8 (margin +1.53 .. +1.83); seeds 0-4 with a flipped policy-gradient
     sign or the log-prob of another action: it falls (margins < -0.07, last < -4.7); with the log-prob of one action
-    dimension only: it rises by < 0.39, to < -2.5. With --policy beta (seeds 0-4): from -1.53 .. -1.66 (a narrower
-    initial policy, Beta(1.69, 1.69) on the box) to -0.39 .. -0.56 (margin +1.04 .. +1.14)."""
+    dimension only: it rises by < 0.39, to < -2.5."""
     t0 = time.time()
     sizes = dict(num_steps=32, total_timesteps=8192, num_minibatches=4, update_epochs=10, n_critic_samples=64)
-    returns = episode_returns(train(rp, tmp_path, learning_rate=3e-3, policy=policy, **sizes))
+    returns = episode_returns(train(rp, tmp_path, learning_rate=3e-3, **sizes))
     k = len(returns) // 5
     first, last = np.mean(returns[:k]), np.mean(returns[-k:])
     print(f"{len(returns)} episodes in {time.time() - t0:.1f} s: mean return {first:.3f} -> {last:.3f}")
     assert k > 300, f"only {len(returns)} episodes"
     msg = f"mean return of the first / last 20% of the episodes: {first:.3f} -> {last:.3f}"
-    if policy == "gaussian":
-        assert last - first > 1.0 and last > -1.5, msg  # the initial policy (mean 0, std 1) gets about -3.2
-    else:
-        assert last - first > 0.7 and last > -1.0, msg
+    assert last - first > 1.0 and last > -1.5, msg  # the initial policy (mean 0, std 1) gets about -3.2

@@ -62,46 +62,6 @@ def test_value_gradient_in_psi_is_finite_and_nonzero(rc):
     assert torch.isfinite(g).all() and (g.abs() > 0).all()
 
 
-def test_beta_policy_stays_in_the_action_box(rc):
-    env = envs.CarRacingObstacles()
-    low, high = torch.as_tensor(env.action_space.low), torch.as_tensor(env.action_space.high)  # steer, gas, brake
-    torch.manual_seed(0)
-    agent = rc.Agent(env.observation_space, env.action_space, policy="beta")
-    x = torch.randint(0, 256, (64, 96, 96, 3), dtype=torch.uint8)
-    psi = torch.tensor([[0.4, 0.08]] * 64)
-    action, logprob, _, _ = agent.get_action_and_value(x, psi)
-    assert (action >= low).all() and (action <= high).all() and torch.isfinite(logprob).all()
-    mean = agent.act(x, psi)
-    assert (mean >= low).all() and (mean <= high).all()
-    torch.testing.assert_close(agent.get_action_and_value(x, psi, action)[1], logprob)
-
-
-def test_tanh_mean_policy_bounds_the_mean_and_starts_as_the_gaussian(rc):
-    """--policy tanh-mean is the Gaussian with its mean through tanh: at initialisation (head outputs ~0.01) it acts
-    as the Gaussian does; a head driven far outside the box (the collapse) still gives means in [-1, 1]."""
-    env = envs.CarRacingObstacles()
-    x = torch.randint(0, 256, (64, 96, 96, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
-    psi = torch.tensor([[0.4, 0.08]] * 64)
-    agents = {}
-    for policy in ("gaussian", "tanh-mean"):
-        torch.manual_seed(0)
-        agents[policy] = rc.Agent(env.observation_space, env.action_space, policy=policy)
-    gauss, tanh_mean = agents["gaussian"], agents["tanh-mean"]
-    torch.testing.assert_close(tanh_mean.act(x, psi), gauss.act(x, psi), atol=1e-5, rtol=0)
-    action = gauss.act(x, psi) + 0.3
-    logprobs = [agent.get_action_and_value(x, psi, action)[1] for agent in (tanh_mean, gauss)]
-    torch.testing.assert_close(*logprobs, atol=1e-4, rtol=0)
-    with torch.no_grad():
-        for agent in agents.values():
-            agent.actor_mean.bias.copy_(torch.tensor([-8.0, -9.0, 15.0]))
-    assert (gauss.act(x, psi).abs() > 7).all()  # the Gaussian's mean leaves the box
-    mean = tanh_mean.act(x, psi)
-    assert (mean.abs() <= 1).all() and (mean.abs() > 0.99).all()
-    logprob = tanh_mean.get_action_and_value(x, psi, action)[1]
-    expected = torch.distributions.Normal(mean, tanh_mean.actor_logstd.exp()).log_prob(action).sum(1)
-    torch.testing.assert_close(logprob, expected)
-
-
 def test_curriculum_defaults_are_the_papers(rc):
     args = rc.Args()
     assert args.learning_rate == 5e-4 and args.curriculum_lr == 2e-4 and args.curriculum_lr_ratio == (1.0, 8.0)

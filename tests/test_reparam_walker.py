@@ -32,8 +32,8 @@ def run(args, runs_dir, name, check=True):
 
 # runs that several tests read: each is made once per xdist worker, so the tests that read one keep to one worker
 SHARED = pytest.mark.xdist_group("reparam_walker_runs")
-# the kill and SIGTERM tests' runs: checkpoints after every update, reward scaling (its state must resume too)
-RESUMED = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1", "--bound-rule", "normalized", "--norm-reward"]
+# the kill and SIGTERM tests' runs: checkpoints after every update, the normalized rule (its running RMS must resume)
+RESUMED = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1", "--bound-rule", "normalized"]
 
 
 @pytest.fixture(scope="module")
@@ -229,26 +229,6 @@ def test_curriculum_state_round_trip(rp, rule):
     np.testing.assert_array_equal(other.psi_t, cur.psi_t)
 
 
-def test_beta_policy_stays_in_the_action_box(rp):
-    env = envs.BipedalWalkerTerrain()
-    low, high = torch.as_tensor(env.action_space.low), torch.as_tensor(env.action_space.high)
-    torch.manual_seed(0)
-    agent = rp.Agent(env.observation_space, env.action_space, policy="beta")
-    x, psi = torch.randn(4096, 24) * 3, torch.tensor([[2.5, 0.1, 0.005]] * 4096)
-    action, logprob, entropy, value = agent.get_action_and_value(x, psi)
-    assert action.shape == (4096, 4) and torch.isfinite(logprob).all() and torch.isfinite(entropy).all()
-    assert (action >= low).all() and (action <= high).all() and action.std(0).min() > 0.2  # a spread, inside the box
-    _, again, _, _ = agent.get_action_and_value(x, psi, action)  # the update's log-prob of the stored action
-    torch.testing.assert_close(again, logprob)
-    alpha, beta = (torch.nn.functional.softplus(agent.actor_mean(torch.cat([x, psi], 1))) + 1).chunk(2, 1)
-    torch.testing.assert_close(agent.act(x, psi), low + alpha / (alpha + beta) * (high - low))  # the Beta's mean
-    with torch.no_grad():
-        agent.actor_mean[-1].bias.fill_(30.0)  # a very confident policy: samples at the box's edge stay finite
-    _, logprob, _, _ = agent.get_action_and_value(x, psi)
-    assert torch.isfinite(logprob).all()
-    assert "actor_logstd" not in dict(agent.named_parameters())
-
-
 def test_agent_value_is_differentiable_in_psi(rp):
     agent = walker_agent(rp)
     x, psi = torch.randn(8, 24), torch.tensor([[2.5, 0.1, 0.005]] * 8, requires_grad=True)
@@ -264,7 +244,7 @@ def test_agent_value_is_differentiable_in_psi(rp):
     [
         pytest.param([], "reparam", marks=SHARED),  # the shared smoke run
         (["--beta", "1.0", "--capture-video"], "reparam-m"),
-        (["--bidirectional", "--async-envs", "--policy", "beta"], "reparam-a"),
+        (["--bidirectional", "--async-envs"], "reparam-a"),
     ],
 )
 def test_smoke(tmp_path, extra, method, request):
@@ -324,10 +304,15 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, whole_run):
 @SHARED
 def test_a_run_stopped_in_its_final_test_resumes_to_the_test_alone(tmp_path, smoke_run):
     """last.pt of the last update, results.json not yet written (a kill during the 500-episode test): the resumed
-    run trains no further and writes the results.json the whole run would have, phase times included."""
+    run trains no further and writes the results.json the whole run would have, phase times included. The last.pt
+    is made as an earlier version wrote it, with the options since retired at their one remaining value."""
     run_dir = copy_run(smoke_run, tmp_path)
     whole = envs.read_results(run_dir / "results.json")
     (run_dir / "results.json").unlink()
+    ckpt = envs.load_checkpoint(run_dir / "last.pt")
+    ckpt["args"].update(policy="gaussian", norm_reward=False)
+    ckpt["reward_scale"] = {"returns": [0.0] * 4, "mean": 0.0, "var": 1.0, "count": 1e-4}
+    envs.save_atomic(ckpt, run_dir / "last.pt")
     out = run(["--resume", str(run_dir / "last.pt")], tmp_path, "ignored-on-resume")
     assert "resumed" in out.stdout and "step " not in out.stdout.replace("at step", "")  # no progress line: no update
     resumed = envs.read_results(run_dir / "results.json")
@@ -349,25 +334,20 @@ def test_resume_without_best_pt_is_a_clear_error_before_training(tmp_path, smoke
     assert not (run_dir / "results.json").exists()
 
 
-def test_reward_scale_divides_by_the_running_std_of_the_discounted_return():
-    off = envs.RewardScale(2, 0.9, enabled=False)
-    r = np.array([1.0, -2.0])
-    assert off(r, np.array([False, False])) is r
-    scale, history, returns = envs.RewardScale(2, 0.9, enabled=True), [], np.zeros(2)
-    rng = np.random.default_rng(0)
-    for t in range(400):
-        reward, done = rng.normal(1.0, 2.0, 2), rng.random(2) < 0.05
-        returns = returns * 0.9 + reward
-        history += list(returns)
-        scaled = scale(reward, done)
-        np.testing.assert_allclose(scaled, np.clip(reward / np.sqrt(np.var(history) + 1e-8), -10, 10), rtol=1e-3)
-        returns[done] = 0.0
-    assert np.var(history) > 4  # the scale is far from 1: the test would see a missing division
-    other = envs.RewardScale(2, 0.9, enabled=True)
-    other.load_state_dict(scale.state_dict())  # as last.pt restores it
-    x = np.array([5.0, -3.0])
-    np.testing.assert_array_equal(other(x, np.array([True, False])), scale(x, np.array([True, False])))
-    assert envs.RewardScale(1, 0.9, True, clip=10.0)(np.array([1e6]), np.array([False]))[0] == 10.0
+@SHARED
+def test_a_checkpoint_of_a_retired_option_is_refused_by_name(tmp_path, smoke_run):
+    """A last.pt of a run made with --policy beta or --norm-reward (options an earlier version had): a one-line error
+    that names the option and the commit that has it, before anything runs; at their remaining value they load."""
+    assert envs.current_args({"seed": 3, "policy": "gaussian", "norm_reward": False}, "x") == {"seed": 3}
+    run_dir = copy_run(smoke_run, tmp_path)
+    (run_dir / "results.json").unlink()
+    ckpt = envs.load_checkpoint(run_dir / "last.pt")
+    for option, flag in (({"policy": "beta"}, "--policy beta"), ({"norm_reward": True}, "--norm-reward")):
+        envs.save_atomic({**ckpt, "args": {**ckpt["args"], **option}}, run_dir / "last.pt")
+        out = run(["--resume", str(run_dir / "last.pt")], tmp_path, "ignored-on-resume", check=False)
+        assert out.returncode == 2 and out.stderr.strip().count("\n") == 0, out.stderr
+        assert f"was trained with {flag}, which this version no longer has (commit " in out.stderr
+    assert not (run_dir / "results.json").exists()
 
 
 def test_phase_timer_adds_to_a_resumed_runs_totals():
