@@ -29,8 +29,9 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
 
 Several RUNS_DIRs may be given (e.g. ``results/walker results/walker_normalized``). A run trained with a
 variant of its method's defaults is a method of its own: ``--bound-rule normalized`` makes ``reparam`` the method
-``reparam+normalized`` ("Reparam (normalized)"), ``--beta-pull`` adds ``+pull``, ``--policy beta`` ``+beta``,
-``--policy tanh-mean`` ``+tanhmean``, ``--norm-reward`` ``+normrew``. Such a row sits after its base method's, and
+``reparam+normalized`` ("Reparam (normalized)"), ``--beta-pull`` adds ``+pull``, and for the CarRacing screen's runs
+the options since retired ``--policy beta`` ``+beta``, ``--policy tanh-mean`` ``+tanhmean``, ``--norm-reward``
+``+normrew``. Such a row sits after its base method's, and
 its "paper" cells are its base method's (the paper's claim about the method). ``--methods`` takes these names too.
 
 ``--readme README.md`` also writes each table into that file, between the lines ``<!-- report:NAME -->`` and
