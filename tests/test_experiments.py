@@ -979,3 +979,37 @@ def test_bench_training_takes_variants_that_start_with_a_dash():
     assert split(["--variants", "--bf16", "--steps=5000"]) == (["--steps=5000"], ["--bf16"])
     assert split(["--steps", "5000", "--torch-threads", "2"]) == (["--steps", "5000", "--torch-threads", "2"], None)
     assert split(["--variants"]) == ([], [])  # main refuses an empty list by name
+
+
+# -- trace --------------------------------------------------------------------------------------------------------
+def test_trace_takes_medians_per_window_and_the_bounds_at_each_windows_end():
+    trace = load_script(ROOT / "experiments" / "trace.py")
+    evals = [[s, float(m), 1.0] for s, m in zip(range(10, 70, 10), [5, 1, 2, 40, 20, 24])]  # windows (0, 30], (30, 60]
+    losses = [[s, {"entropy": 4.0 - s / 100, "approx_kl": s / 1000}] for s, _, _ in evals]
+    bounds = [[s, {"upper_f": 2.0 + s / 100, "upper_rho": 0.1, "upper_s": 0.0}] for s in range(5, 85, 5)]  # to 80
+    rows = trace.trace("walker", evals, bounds, losses, window=30)
+    assert [r["steps"] for r in rows] == [(0, 30), (30, 60), (60, 90)]
+    assert (rows[0]["eval_median"], rows[0]["eval_min"], rows[0]["eval_max"], rows[0]["n_eval"]) == (2.0, 1.0, 5.0, 3)
+    assert rows[1]["eval_median"] == 24.0 and rows[1]["entropy"] == pytest.approx(3.5) and rows[1]["approx_kl"] == 0.05
+    assert rows[0]["upper_f"] == pytest.approx((2.3, 0.3)) and rows[1]["upper_rho"] == pytest.approx((0.1, 0.5))
+    assert rows[2]["n_eval"] == 0 and "eval_median" not in rows[2] and rows[2]["upper_f"][0] == pytest.approx(2.8)
+    text = trace.format_rows(rows)
+    assert "| 0–0 | 2.0 [1.0, 5.0] (n=3) | 3.8 | 0.02 | 2.3 (u 0.30) |" in text and "| 0–0 | — |" in text
+
+
+def test_trace_reads_a_finished_runs_results_json_and_last_pt_alike(tiny_checkpoint, capsys):
+    trace = load_script(ROOT / "experiments" / "trace.py")
+    run_dir = tiny_checkpoint.parent
+    outs = []
+    for name in ("results.json", "last.pt"):
+        assert trace.main([str(run_dir / name), "--window", "500"]) == 0
+        outs.append(capsys.readouterr().out)
+    rows = outs[0].splitlines()[2:]  # one update of 1000 steps, its E_eval at 1000: (0, 500] holds nothing
+    assert outs[0] == outs[1] and len(rows) == 1 and rows[0].startswith("| 0–1 | ") and "(n=1)" in rows[0]
+    for argv, needle in (
+        ([str(tiny_checkpoint)], "is neither a results.json nor a last.pt (a best.pt holds no curves)"),
+        ([str(run_dir / "missing.json")], "no file at"),
+        ([str(run_dir / "last.pt"), "--window", "0"], "--window must be > 0, got 0"),
+    ):
+        assert trace.main(argv) == 2
+        assert needle in capsys.readouterr().err

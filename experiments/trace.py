@@ -1,0 +1,110 @@
+"""What happened during a run, window by window, from its results.json (a finished run) or its last.pt (a run
+under way): the E_eval means, the PPO update's diagnostics and the curriculum's bounds.
+
+    python experiments/trace.py results/carracing_v2/carracing__vanilla__3/results.json
+    python experiments/trace.py runs/<run>/last.pt --window 50000
+
+Each row is a window of ``--window`` steps (default 100k, ten E_eval at the default --eval-freq): the median of
+the E_eval means in it with their min and max; the median entropy and approx_kl of the updates logged at those
+E_eval steps (``extra.loss_curve``); and each curriculum bound as its window's last update left it (``upper_*``
+or ``lower_*``, in the parameter's units and, in brackets, as the fraction u of its range). The results READMEs
+quote these numbers as "medians per 100k". A collapse shows as entropy or approx_kl leaving its band, a decline
+that best.pt hides as an E_eval median falling below the best.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+import envs  # noqa: E402
+
+
+def load_curves(path: str) -> tuple[str, list, list, list]:
+    """(env name, eval_curve, curriculum_curve, loss_curve) of a results.json or a last.pt."""
+    if not Path(path).is_file():
+        raise envs.UsageError(f"no file at {path}")
+    if path.endswith(".json"):
+        r = envs.read_results(path)
+        return r["env"], r["eval_curve"], r["curriculum_curve"], r.get("extra", {}).get("loss_curve", [])
+    ckpt = envs.load_checkpoint(path)
+    progress = ckpt.get("progress") if isinstance(ckpt, dict) else None
+    if not isinstance(progress, dict) or "args" not in ckpt:
+        raise envs.UsageError(f"{path} is neither a results.json nor a last.pt (a best.pt holds no curves)")
+    name = ckpt["args"].get("env") or next((k for k, v in envs.ENV_IDS.items() if v == ckpt["args"].get("env_id")), None)
+    if name not in envs.ENV_IDS:
+        raise envs.UsageError(f"{path}: unknown environment {ckpt['args'].get('env_id')!r}")
+    return name, progress["eval_curve"], progress["curriculum_curve"], progress.get("loss_curve", [])
+
+
+def trace(env_name: str, eval_curve, curriculum_curve, loss_curve, window: int) -> list[dict]:
+    """One dict per window that holds an E_eval or an update: its first step and what the module docstring says."""
+    space = envs.param_space(env_name)
+    last = max([s for s, *_ in eval_curve] + [s for s, _ in curriculum_curve], default=0)
+    rows = []
+    for start in range(0, last, window):
+        end = start + window  # the window (start, end]: its last E_eval is the one at end
+        evals = [m for s, m, _ in eval_curve if start < s <= end]
+        losses = [d for s, d in loss_curve if start < s <= end]
+        bounds = [d for s, d in curriculum_curve if start < s <= end]
+        if not evals and not bounds:
+            continue
+        row = {"steps": (start, end), "n_eval": len(evals)}
+        if evals:
+            row.update(eval_median=float(np.median(evals)), eval_min=float(min(evals)), eval_max=float(max(evals)))
+        for key in ("entropy", "approx_kl"):
+            values = [float(d[key]) for d in losses if key in d]
+            if values:
+                row[key] = float(np.median(values))
+        if bounds:
+            for j, n in enumerate(space.names):
+                for side in ("upper", "lower"):
+                    if f"{side}_{n}" in bounds[-1]:
+                        v = float(bounds[-1][f"{side}_{n}"])
+                        row[f"{side}_{n}"] = (v, (v - space.low[j]) / (space.high[j] - space.low[j]))
+        rows.append(row)
+    return rows
+
+
+def format_rows(rows: list[dict]) -> str:
+    bound_keys = sorted({k for r in rows for k in r if k.startswith(("upper_", "lower_"))})
+    head = ["steps (k)", "E_eval median [min, max]", "entropy", "approx_kl", *bound_keys]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        a, b = r["steps"]
+        cells = [f"{a // 1000}–{b // 1000}"]
+        if r["n_eval"]:
+            cells.append(f"{r['eval_median']:.1f} [{r['eval_min']:.1f}, {r['eval_max']:.1f}] (n={r['n_eval']})")
+        else:
+            cells.append("—")
+        cells += [f"{r[k]:.3g}" if k in r else "—" for k in ("entropy", "approx_kl")]
+        cells += [f"{r[k][0]:.4g} (u {r[k][1]:.2f})" if k in r else "—" for k in bound_keys]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", help="a run's results.json or last.pt")
+    parser.add_argument("--window", type=int, default=100_000, help="steps per row (default 100000)")
+    cli = parser.parse_args(argv)
+    try:
+        if cli.window <= 0:
+            raise envs.UsageError(f"--window must be > 0, got {cli.window}")
+        env_name, eval_curve, curriculum_curve, loss_curve = load_curves(cli.run)
+        rows = trace(env_name, eval_curve, curriculum_curve, loss_curve, cli.window)
+    except (envs.UsageError, envs.ResultsError) as e:
+        print(f"trace.py: error: {e}", file=sys.stderr)
+        return 2
+    print(format_rows(rows) if rows else "no E_eval or update recorded yet")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
