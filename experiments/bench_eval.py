@@ -63,8 +63,10 @@ def main(argv: list[str] | None = None) -> None:
     env.close()
     if cli.checkpoint:
         try:
-            agent.load_state_dict(envs.load_checkpoint(cli.checkpoint)["agent"])
-        except (envs.UsageError, KeyError, RuntimeError) as e:  # unreadable, foreign, another agent's
+            ckpt = envs.load_checkpoint(cli.checkpoint)
+            envs.current_args(ckpt.get("args", {}), cli.checkpoint)  # a retired option's weights could load as another policy
+            agent.load_state_dict(ckpt["agent"])
+        except (envs.UsageError, KeyError, AttributeError, RuntimeError) as e:  # unreadable, foreign, another agent's
             parser.error(f"--checkpoint {cli.checkpoint}: {type(e).__name__}: {e}")
     policy = envs.protocol.agent_policy(agent, cli.env)
     inference = [0.0]

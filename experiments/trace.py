@@ -7,7 +7,8 @@ under way): the E_eval means, the PPO update's diagnostics and the curriculum's 
 Each row is a window of ``--window`` steps (default 100k, ten E_eval at the default --eval-freq): the median of
 the E_eval means in it with their min and max; the median entropy and approx_kl of the updates logged at those
 E_eval steps (``extra.loss_curve``); and each curriculum bound as its window's last update left it (``upper_*``
-or ``lower_*``, in the parameter's units and, in brackets, as the fraction u of its range). The results READMEs
+or ``lower_*``, in the parameter's units and, in brackets, as the fraction u of its range; Vanilla's are its one
+psi, Random's psi_max; SPRL's and ALP-GMM's distributions have no bound to show). The results READMEs
 quote these numbers as "medians per 100k". A collapse shows as entropy or approx_kl leaving its band, a decline
 that best.pt hides as an E_eval median falling below the best.
 """
@@ -44,18 +45,18 @@ def load_curves(path: str) -> tuple[str, list, list, list]:
 
 
 def trace(env_name: str, eval_curve, curriculum_curve, loss_curve, window: int) -> list[dict]:
-    """One dict per window that holds an E_eval or an update: its first step and what the module docstring says."""
+    """One dict per window that holds an E_eval or an update: its steps and what the module docstring says."""
     space = envs.param_space(env_name)
-    last = max([s for s, *_ in eval_curve] + [s for s, _ in curriculum_curve], default=0)
+    by_window: dict[int, dict[str, list]] = {}  # the window (k * window, (k + 1) * window]: its last E_eval is at the end
+    for key, curve in (("evals", [(s, m) for s, m, _ in eval_curve]), ("losses", loss_curve), ("bounds", curriculum_curve)):
+        for step, value in curve:
+            by_window.setdefault((step - 1) // window, {"evals": [], "losses": [], "bounds": []})[key].append(value)
     rows = []
-    for start in range(0, last, window):
-        end = start + window  # the window (start, end]: its last E_eval is the one at end
-        evals = [m for s, m, _ in eval_curve if start < s <= end]
-        losses = [d for s, d in loss_curve if start < s <= end]
-        bounds = [d for s, d in curriculum_curve if start < s <= end]
+    for k in sorted(by_window):
+        evals, losses, bounds = (by_window[k][key] for key in ("evals", "losses", "bounds"))
         if not evals and not bounds:
             continue
-        row = {"steps": (start, end), "n_eval": len(evals)}
+        row = {"steps": (k * window, (k + 1) * window), "n_eval": len(evals)}
         if evals:
             row.update(eval_median=float(np.median(evals)), eval_min=float(min(evals)), eval_max=float(max(evals)))
         for key in ("entropy", "approx_kl"):
@@ -78,7 +79,7 @@ def format_rows(rows: list[dict]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         a, b = r["steps"]
-        cells = [f"{a // 1000}–{b // 1000}"]
+        cells = [f"{a / 1000:g}–{b / 1000:g}"]
         if r["n_eval"]:
             cells.append(f"{r['eval_median']:.1f} [{r['eval_min']:.1f}, {r['eval_max']:.1f}] (n={r['n_eval']})")
         else:

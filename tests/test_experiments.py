@@ -723,11 +723,14 @@ def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
     import torch
 
     play = load_script(ROOT / "experiments" / "play.py")
-    corrupt, foreign = tmp_path / "corrupt.pt", tmp_path / "foreign.pt"
+    corrupt, foreign, retired = tmp_path / "corrupt.pt", tmp_path / "foreign.pt", tmp_path / "retired.pt"
     corrupt.write_bytes(b"not a checkpoint")
     torch.save({"weights": 1}, foreign)
+    best = envs.load_checkpoint(tiny_checkpoint)  # as an earlier version saved a --policy tanh-mean run's best.pt: its
+    torch.save({**best, "args": {**best["args"], "policy": "tanh-mean"}}, retired)  # weights fit the Gaussian agent
     for argv, needle in (
         ([str(tmp_path / "missing.pt")], "no checkpoint at"),
+        ([str(retired)], f"{retired} was trained with --policy tanh-mean, which this version no longer has"),
         ([str(corrupt)], f"cannot read checkpoint {corrupt}"),
         ([str(foreign)], "is not a checkpoint of a training script"),
         ([str(tiny_checkpoint), "--params", "2.5", "1.5", "0"], "rho=1.5 is outside its valid range [0, 1]"),
@@ -984,17 +987,24 @@ def test_bench_training_takes_variants_that_start_with_a_dash():
 # -- trace --------------------------------------------------------------------------------------------------------
 def test_trace_takes_medians_per_window_and_the_bounds_at_each_windows_end():
     trace = load_script(ROOT / "experiments" / "trace.py")
-    evals = [[s, float(m), 1.0] for s, m in zip(range(10, 70, 10), [5, 1, 2, 40, 20, 24])]  # windows (0, 30], (30, 60]
-    losses = [[s, {"entropy": 4.0 - s / 100, "approx_kl": s / 1000}] for s, _, _ in evals]
-    bounds = [[s, {"upper_f": 2.0 + s / 100, "upper_rho": 0.1, "upper_s": 0.0}] for s in range(5, 85, 5)]  # to 80
-    rows = trace.trace("walker", evals, bounds, losses, window=30)
-    assert [r["steps"] for r in rows] == [(0, 30), (30, 60), (60, 90)]
+    steps = range(10_000, 70_000, 10_000)  # windows (0, 30k], (30k, 60k]
+    evals = [[s, float(m), 1.0] for s, m in zip(steps, [5, 1, 2, 40, 20, 24])]
+    losses = [[s, {"entropy": 4.0 - s / 1e5, "approx_kl": s / 1e6}] for s in steps]
+    bounds = [[s, {"upper_f": 2.0 + s / 1e5, "upper_rho": 0.1, "lower_s": 0.01 - s / 1e7}] for s in range(5000, 85_000, 5000)]
+    rows = trace.trace("walker", evals, bounds, losses, window=30_000)
+    assert [r["steps"] for r in rows] == [(0, 30_000), (30_000, 60_000), (60_000, 90_000)]
     assert (rows[0]["eval_median"], rows[0]["eval_min"], rows[0]["eval_max"], rows[0]["n_eval"]) == (2.0, 1.0, 5.0, 3)
     assert rows[1]["eval_median"] == 24.0 and rows[1]["entropy"] == pytest.approx(3.5) and rows[1]["approx_kl"] == 0.05
     assert rows[0]["upper_f"] == pytest.approx((2.3, 0.3)) and rows[1]["upper_rho"] == pytest.approx((0.1, 0.5))
+    assert rows[1]["lower_s"] == pytest.approx((0.004, 0.4))  # a Reverse-style lower bound, in units and in u
     assert rows[2]["n_eval"] == 0 and "eval_median" not in rows[2] and rows[2]["upper_f"][0] == pytest.approx(2.8)
     text = trace.format_rows(rows)
-    assert "| 0–0 | 2.0 [1.0, 5.0] (n=3) | 3.8 | 0.02 | 2.3 (u 0.30) |" in text and "| 0–0 | — |" in text
+    assert "| 0–30 | 2.0 [1.0, 5.0] (n=3) | 3.8 | 0.02 | 0.007 (u 0.70) | 2.3 (u 0.30) | 0.1 (u 0.50) |" in text
+    assert "| 60–90 | — | — | — |" in text
+    sprl = [[s, {"mu_f": 2.5, "sigma_f": 0.1}] for s in steps]  # a distribution, no bound: E_eval and losses only
+    (row,) = trace.trace("walker", evals[:3], sprl[:3], losses[:3], window=30_000)
+    assert row["eval_median"] == 2.0 and not any(k.startswith(("upper_", "lower_")) for k in row)
+    assert trace.format_rows([row]).splitlines()[0] == "| steps (k) | E_eval median [min, max] | entropy | approx_kl |"
 
 
 def test_trace_reads_a_finished_runs_results_json_and_last_pt_alike(tiny_checkpoint, capsys):
@@ -1005,7 +1015,7 @@ def test_trace_reads_a_finished_runs_results_json_and_last_pt_alike(tiny_checkpo
         assert trace.main([str(run_dir / name), "--window", "500"]) == 0
         outs.append(capsys.readouterr().out)
     rows = outs[0].splitlines()[2:]  # one update of 1000 steps, its E_eval at 1000: (0, 500] holds nothing
-    assert outs[0] == outs[1] and len(rows) == 1 and rows[0].startswith("| 0–1 | ") and "(n=1)" in rows[0]
+    assert outs[0] == outs[1] and len(rows) == 1 and rows[0].startswith("| 0.5–1 | ") and "(n=1)" in rows[0]
     for argv, needle in (
         ([str(tiny_checkpoint)], "is neither a results.json nor a last.pt (a best.pt holds no curves)"),
         ([str(run_dir / "missing.json")], "no file at"),

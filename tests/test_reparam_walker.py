@@ -32,7 +32,8 @@ def run(args, runs_dir, name, check=True):
 
 # runs that several tests read: each is made once per xdist worker, so the tests that read one keep to one worker
 SHARED = pytest.mark.xdist_group("reparam_walker_runs")
-# the kill and SIGTERM tests' runs: checkpoints after every update, the normalized rule (its running RMS must resume)
+# the kill and SIGTERM tests' runs: checkpoints after every update; the normalized rule (the default, named: its
+# running RMS must resume)
 RESUMED = [*SMOKE, "--total-timesteps", "4000", "--checkpoint-freq", "1", "--bound-rule", "normalized"]
 
 
