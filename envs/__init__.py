@@ -22,10 +22,12 @@ from envs.checkpoints import (
     checkpoint_note,
     current_args,
     load_checkpoint,
+    only_the_test_left,
     restore_checkpoint,
     resume_args,
     save_checkpoint,
     script_agent,
+    without_weights,
 )
 from envs.discounted import DiscountedReturn
 from envs.params import ParamSpace, param_space
@@ -57,7 +59,7 @@ __all__ = ["ENV_IDS", "OBS_KEYS", "BipedalWalkerTerrain", "CarRacingObstacles", 
 __all__ += ["ResultsError", "aggregate", "eval_set", "evaluate", "git_commit", "iqm", "read_results", "test_set"]
 __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agent", "evaluate_during_training"]
 __all__ += ["record_gif", "final_test", "resume_args", "EvaluationStopped"]
-__all__ += ["current_args"]
+__all__ += ["current_args", "only_the_test_left", "without_weights"]
 __all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint", "script_agent"]
 __all__ += ["PhaseTimer", "RunArgs", "UsageError", "check_args", "default_signals", "open_run"]
 __all__ += ["print_progress"]

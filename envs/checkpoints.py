@@ -60,6 +60,11 @@ def resume_args(args, args_class):
         if args.total_timesteps is not None:
             overrides["total_timesteps"] = args.total_timesteps
         args = args_class(**{**current_args(ckpt["args"], args.resume), **overrides})
+        if ckpt.get("test_only") and (args.total_timesteps or 0) // (args.num_envs * args.num_steps) > ckpt["iteration"]:
+            raise UsageError(
+                f"{args.resume} holds no weights (a test-only checkpoint): it can run its run's final test, "
+                f"not train on to --total-timesteps {args.total_timesteps}"
+            )
         print(f"resumed {args.resume} at step {ckpt['global_step']}", flush=True)
     if args.total_timesteps is None:
         args.total_timesteps = 1_000_000
@@ -83,8 +88,9 @@ def restore_checkpoint(ckpt: dict, *, agent, optimizer, curriculum, vec, device)
     mid-episode and its next episode's psi queued again. Returns the vector env's current observation."""
     import torch
 
-    agent.load_state_dict(ckpt["agent"])
-    optimizer.load_state_dict(ckpt["optimizer"])
+    if not ckpt.get("test_only"):  # a test-only checkpoint: the final test loads best.pt, nothing else trains
+        agent.load_state_dict(ckpt["agent"])
+        optimizer.load_state_dict(ckpt["optimizer"])
     curriculum.load_state_dict(ckpt["curriculum"])
     random.setstate(ckpt["rng"]["python"])
     torch.set_rng_state(ckpt["rng"]["torch"])
@@ -94,6 +100,24 @@ def restore_checkpoint(ckpt: dict, *, agent, optimizer, curriculum, vec, device)
         next_obs, _ = vec.reset(options={"reset_mask": np.arange(vec.num_envs) == i, "replay": record})
     vec.set_attr("next_params", list(np.array(ckpt["queued"])))
     return next_obs
+
+
+def only_the_test_left(ckpt: dict) -> bool:
+    """Whether a ``last.pt`` was written after its run's last update and E_eval: what remains is the final test,
+    which uses ``best.pt`` and the records, not the final weights or Adam's state."""
+    args = ckpt.get("args", {})
+    total, batch = args.get("total_timesteps"), args.get("num_envs", 0) * args.get("num_steps", 0)
+    if not total or not batch or ckpt.get("eval_pending", False):
+        return False
+    return ckpt.get("iteration", 0) >= max(1, total // batch)
+
+
+def without_weights(ckpt: dict) -> dict:
+    """A ``last.pt`` with only the final test left, without the weights and Adam's state (for CarRacing 26 MB of its
+    26.3): resumed, it runs the test and writes the results.json the whole run would have; it cannot train on."""
+    if not only_the_test_left(ckpt):
+        raise UsageError(f"step {ckpt.get('global_step')}: the run has training or an E_eval left, which need the weights")
+    return {**{k: v for k, v in ckpt.items() if k not in ("agent", "optimizer")}, "test_only": True}
 
 
 def checkpoint_note(run_dir) -> str:

@@ -1023,3 +1023,43 @@ def test_trace_reads_a_finished_runs_results_json_and_last_pt_alike(tiny_checkpo
     ):
         assert trace.main(argv) == 2
         assert needle in capsys.readouterr().err
+
+
+# -- carry --------------------------------------------------------------------------------------------------------
+def test_carry_drops_the_weights_only_where_the_test_alone_is_left(tiny_checkpoint, tmp_path, capsys):
+    """A run stopped before its final test, carried without weights: resumed, it trains no further (refused where
+    asked to) and writes the results.json the whole run wrote. A running or finished run is refused by name."""
+    import fcntl
+
+    carry = load_script(ROOT / "experiments" / "carry.py")
+    run_dir, out = tmp_path / "runs" / "r", tmp_path / "out"
+    shutil.copytree(tiny_checkpoint.parent, run_dir)
+    whole = envs.read_results(run_dir / "results.json")
+    assert carry.main([str(run_dir), str(out)]) == 2 and "is finished (results.json)" in capsys.readouterr().err
+    (run_dir / "results.json").unlink()
+    fd = os.open(run_dir / ".lock", os.O_RDWR | os.O_CREAT)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # as a running trainer holds it
+    assert carry.main([str(run_dir), str(out)]) == 2 and "is in use by a trainer: stop it first" in capsys.readouterr().err
+    os.close(fd)
+    assert carry.main([str(run_dir), str(out)]) == 0
+    assert "step 1000, only the final test left: last.pt without weights" in capsys.readouterr().out
+    dest = out / "r"
+    slim = envs.load_checkpoint(dest / "last.pt")
+    assert slim["test_only"] and "agent" not in slim and "optimizer" not in slim
+    assert (dest / "last.pt").stat().st_size * 5 < (run_dir / "last.pt").stat().st_size
+    assert {p.name for p in dest.iterdir()} >= {"best.pt", "last.pt"} and ".lock" not in {p.name for p in dest.iterdir()}
+
+    script = [sys.executable, str(ROOT / "reparam_ppo_walker.py"), "--resume", str(dest / "last.pt")]
+    refused = subprocess.run([*script, "--total-timesteps", "2000"], capture_output=True, text=True, env=ENV, cwd=ROOT)
+    assert refused.returncode == 2 and "holds no weights (a test-only checkpoint)" in refused.stderr, refused.stderr
+    subprocess.run(script, check=True, capture_output=True, env=ENV, cwd=ROOT, timeout=300)
+    resumed = envs.read_results(dest / "results.json")
+    for key in ("eval_curve", "curriculum_curve", "best_step", "test_episodes", "train_time_s"):
+        assert resumed[key] == whole[key], key
+
+    for change in ({"iteration": 0}, {"eval_pending": True}):  # training, or an E_eval, left: last.pt goes whole
+        ckpt = envs.load_checkpoint(run_dir / "last.pt")
+        envs.save_atomic({**ckpt, **change}, run_dir / "last.pt")
+        shutil.rmtree(out)
+        assert carry.main([str(run_dir), str(out)]) == 0 and "last.pt whole" in capsys.readouterr().out
+        assert (out / "r" / "last.pt").read_bytes() == (run_dir / "last.pt").read_bytes()
