@@ -60,7 +60,7 @@ def resume_args(args, args_class):
         if args.total_timesteps is not None:
             overrides["total_timesteps"] = args.total_timesteps
         args = args_class(**{**current_args(ckpt["args"], args.resume), **overrides})
-        if ckpt.get("test_only") and (args.total_timesteps or 0) // (args.num_envs * args.num_steps) > ckpt["iteration"]:
+        if ckpt.get("test_only") and not only_the_test_left({**ckpt, "args": dataclasses.asdict(args)}):
             raise UsageError(
                 f"{args.resume} holds no weights (a test-only checkpoint): it can run its run's final test, "
                 f"not train on to --total-timesteps {args.total_timesteps}"

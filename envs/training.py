@@ -233,16 +233,25 @@ def open_run(args, method: str, resumed: bool):
 _LOCKS: list[int] = []  # the run directories' lock files this process holds, until it exits
 
 
-def lock_run_dir(run_dir: str) -> None:
-    """One trainer per run directory: an exclusive flock on ``run_dir/.lock``, released when the process ends (a
-    kill included). A second trainer on the directory (a resubmitted job, a second resume) is a UsageError."""
+def try_lock_run_dir(run_dir) -> tuple[int | None, str]:
+    """``(fd, "")`` holding an exclusive flock on ``run_dir/.lock`` (closing fd releases it), or ``(None, holder)``
+    where another process holds it: the holder as its trainer wrote itself into the file."""
     fd = os.open(os.path.join(run_dir, ".lock"), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         holder = os.read(fd, 200).decode(errors="replace").strip() or "unknown"
         os.close(fd)
-        raise UsageError(f"{run_dir} is in use by another trainer ({holder}): two processes would write one run") from None
+        return None, holder
+    return fd, ""
+
+
+def lock_run_dir(run_dir: str) -> None:
+    """One trainer per run directory: an exclusive flock on ``run_dir/.lock``, released when the process ends (a
+    kill included). A second trainer on the directory (a resubmitted job, a second resume) is a UsageError."""
+    fd, holder = try_lock_run_dir(run_dir)
+    if fd is None:
+        raise UsageError(f"{run_dir} is in use by another trainer ({holder}): two processes would write one run")
     os.ftruncate(fd, 0)
     os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode())
     _LOCKS.append(fd)

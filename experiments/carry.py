@@ -13,7 +13,6 @@ is still running (its directory's lock is held) or already finished (``results.j
 from __future__ import annotations
 
 import argparse
-import fcntl
 import os
 import shutil
 import sys
@@ -23,29 +22,28 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import envs  # noqa: E402
+from envs.training import try_lock_run_dir  # noqa: E402
 
 KEPT = ("best.pt", "train.log", "slurm.log")  # and events.out.tfevents.*
 
 
-def carry(run_dir: Path, out: Path) -> tuple[Path, bool]:
-    """Copy the run to ``out/<run name>``; returns (that directory, whether last.pt went without its weights)."""
+def carry(run_dir: Path, out: Path) -> tuple[Path, bool, int]:
+    """Copy the run to ``out/<run name>``; returns (that directory, whether last.pt went without its weights, its
+    step)."""
     if not (run_dir / "last.pt").is_file():
         raise envs.UsageError(f"{run_dir} holds no last.pt: nothing to resume")
     if (run_dir / "results.json").exists():
         raise envs.UsageError(f"{run_dir} is finished (results.json): copy results.json, not the checkpoints")
-    fd = os.open(run_dir / ".lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-    try:  # a running trainer holds the lock (envs.training.lock_run_dir): its files would change under the copy
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        os.close(fd)
-        raise envs.UsageError(f"{run_dir} is in use by a trainer: stop it first (Ctrl-C or SIGTERM writes last.pt)") from None
+    fd, _ = try_lock_run_dir(run_dir)  # a running trainer holds it: its files would change under the copy
+    if fd is None:
+        raise envs.UsageError(f"{run_dir} is in use by a trainer: stop it first (Ctrl-C or SIGTERM writes last.pt)")
     try:
         return copy_run(run_dir, out)
     finally:
         os.close(fd)  # releases the lock
 
 
-def copy_run(run_dir: Path, out: Path) -> tuple[Path, bool]:
+def copy_run(run_dir: Path, out: Path) -> tuple[Path, bool, int]:
     ckpt = envs.load_checkpoint(run_dir / "last.pt")
     dest = out / run_dir.name
     if dest.resolve() == run_dir.resolve():
@@ -59,7 +57,7 @@ def copy_run(run_dir: Path, out: Path) -> tuple[Path, bool]:
         envs.save_atomic(envs.without_weights(ckpt), dest / "last.pt")
     else:
         shutil.copy2(run_dir / "last.pt", dest / "last.pt")
-    return dest, slim
+    return dest, slim, ckpt["global_step"]
 
 
 def main(argv=None) -> int:
@@ -68,11 +66,10 @@ def main(argv=None) -> int:
     parser.add_argument("out", help="the directory to carry it into: the run lands in OUT/<run name>/")
     cli = parser.parse_args(argv)
     try:
-        dest, slim = carry(Path(cli.run_dir), Path(cli.out))
+        dest, slim, step = carry(Path(cli.run_dir), Path(cli.out))
     except envs.UsageError as e:
         print(f"carry.py: error: {e}", file=sys.stderr)
         return 2
-    step = envs.load_checkpoint(dest / "last.pt")["global_step"]
     size = sum(p.stat().st_size for p in dest.iterdir()) / 1e6
     what = "only the final test left: last.pt without weights" if slim else "last.pt whole"
     print(f"{dest}: step {step}, {what}, {size:.1f} MB in all")

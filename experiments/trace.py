@@ -21,8 +21,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
 
 import numpy as np  # noqa: E402
+from play import ENV_OF_ID  # noqa: E402
 
 import envs  # noqa: E402
 
@@ -38,7 +40,7 @@ def load_curves(path: str) -> tuple[str, list, list, list]:
     progress = ckpt.get("progress") if isinstance(ckpt, dict) else None
     if not isinstance(progress, dict) or "args" not in ckpt:
         raise envs.UsageError(f"{path} is neither a results.json nor a last.pt (a best.pt holds no curves)")
-    name = ckpt["args"].get("env") or next((k for k, v in envs.ENV_IDS.items() if v == ckpt["args"].get("env_id")), None)
+    name = ckpt["args"].get("env") or ENV_OF_ID.get(ckpt["args"].get("env_id"))
     if name not in envs.ENV_IDS:
         raise envs.UsageError(f"{path}: unknown environment {ckpt['args'].get('env_id')!r}")
     return name, progress["eval_curve"], progress["curriculum_curve"], progress.get("loss_curve", [])
