@@ -37,7 +37,9 @@ process about 2x faster (``docs/performance.md``); a run alone on its cores is f
 A failing run (non-zero exit, a missing script, or no ``results.json`` at the end) is reported with the tail
 of its log and does not stop the others. At the end a summary table (run, status, wall time) is printed;
 the exit status is 1 if any run failed, 2 for bad arguments, 130 when interrupted (Ctrl-C; killed runs
-resume from their ``last.pt`` next time). Then: ``python experiments/report.py <runs-dir> --out <dir>``.
+resume from their ``last.pt`` next time). A script stopped by a signal of its own (``kill -INT`` or ``kill`` of
+the script, not of the sweep) has written its ``last.pt``: it is reported as interrupted, not failed, and the
+sweep exits with 1 since its grid is not done. Then: ``python experiments/report.py <runs-dir> --out <dir>``.
 """
 
 from __future__ import annotations
@@ -85,6 +87,8 @@ SLURM_RESOURCES = {
 }
 SLURM_WARNING_S = 300  # SIGUSR1 this long before the time limit: the script stops cleanly and the task requeues itself
 SLURM_JOBS = "jobs.json"  # <runs-dir>/slurm/jobs.json: the runs of every array submitted, by array job id
+# A script's exit status after it wrote last.pt on a signal (envs.training.stop_on_signals: 128 + the signal)
+STOPPED_BY = {128 + signal.SIGINT: "SIGINT", 128 + signal.SIGTERM: "SIGTERM"}
 # Set by the sweep itself; after `--` they would contradict the run directory or the resume logic.
 RESERVED_FLAGS = ("--seed", "--runs-dir", "--run-name", "--resume", "--total-timesteps", "--env")
 
@@ -263,6 +267,9 @@ class Sweep:
                 copy_atomic(run.run_dir / "results.json", self.results_dir / run.name / "results.json")
         elif self.stopping.is_set():
             run.status, run.note = "interrupted", f"exit code {rc}; continues from its last.pt next time"
+        elif rc in STOPPED_BY and (run.run_dir / "last.pt").exists():  # Ctrl-C or kill of the script itself
+            run.status = "interrupted"
+            run.note = f"stopped by {STOPPED_BY[rc]} from outside the sweep; continues from its last.pt next time"
         elif rc != 0:
             run.status, run.note = "failed", f"exit code {rc}"
         else:
@@ -663,6 +670,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sweep: {len(failed)} run(s) failed: " + ", ".join(r.name for r in failed), file=sys.stderr)
         for r in failed:
             print(f"  {r.name}: {r.note}; log: {r.run_dir / LOG_NAME}", file=sys.stderr)
+        return 1
+    stopped = [r for r in todo if r.status == "interrupted"]
+    if stopped:
+        print(
+            f"sweep: {len(stopped)} run(s) stopped from outside the sweep: "
+            + ", ".join(r.name for r in stopped)
+            + "; the same command resumes them",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

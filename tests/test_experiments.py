@@ -606,6 +606,32 @@ def test_sweep_failure_does_not_stop_the_rest(tmp_path, capsys, monkeypatch, swe
     assert [line.split()[1] for line in summary[-3:]] == ["failed", "failed", "done"]
 
 
+def test_sweep_reports_a_script_stopped_by_its_own_signal_as_interrupted(tmp_path, capsys, monkeypatch, sweep_env):
+    """`kill -INT` or `kill` of the trainer itself (not of the sweep): it wrote last.pt and exited 130 or 143. That is
+    an interruption the next sweep resumes, not a failure; without last.pt the same exit status is a failure."""
+    stopped = tmp_path / "stopped.py"  # what a trainer does on a signal: last.pt in its run directory, 128 + signum
+    stopped.write_text(
+        "import sys, pathlib\nargs = sys.argv\nrun = pathlib.Path(args[args.index('--runs-dir') + 1]) / "
+        "args[args.index('--run-name') + 1]\n(run / 'last.pt').write_bytes(b'x')\n"
+        "sys.exit(143 if 'random' in run.name else 130)\n"
+    )
+    crashed = tmp_path / "crashed.py"  # the same status, no last.pt
+    crashed.write_text("import sys\nsys.exit(130)\n")
+    monkeypatch.setitem(sweep.METHODS, "vanilla", (str(stopped), ""))
+    monkeypatch.setitem(sweep.METHODS, "random", (str(stopped), ""))
+    monkeypatch.setitem(sweep.METHODS, "manual", (str(crashed), ""))
+    argv = ["--env", "walker", "--methods", "vanilla,random", "--seeds", "1", "--workers", "1"]
+    assert sweep.main([*argv, "--runs-dir", str(tmp_path / "runs"), *TINY]) == 1
+    captured = capsys.readouterr()
+    assert "walker__vanilla__1: interrupted" in captured.out and "stopped by SIGINT from outside the sweep" in captured.out
+    assert "stopped by SIGTERM from outside the sweep" in captured.out and "failed" not in captured.out
+    assert "2 run(s) stopped from outside the sweep: walker__vanilla__1, walker__random__1" in captured.err
+    argv[3] = "manual"
+    assert sweep.main([*argv, "--runs-dir", str(tmp_path / "runs"), *TINY]) == 1
+    captured = capsys.readouterr()
+    assert "walker__manual__1: failed" in captured.out and "1 run(s) failed" in captured.err
+
+
 def test_sweep_dry_run_and_bad_input(tmp_path, capsys):
     argv = ["--env", "both", "--methods", "all", "--seeds", "1,3", "--runs-dir", str(tmp_path), "--dry-run"]
     assert sweep.main([*argv, "--", "--eval-freq", "5000"]) == 0
