@@ -670,17 +670,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sweep: {len(failed)} run(s) failed: " + ", ".join(r.name for r in failed), file=sys.stderr)
         for r in failed:
             print(f"  {r.name}: {r.note}; log: {r.run_dir / LOG_NAME}", file=sys.stderr)
-        return 1
-    stopped = [r for r in todo if r.status == "interrupted"]
-    if stopped:
+    stopped = [r for r in runs if r.status == "interrupted"]
+    if stopped:  # named beside any failures: the same command resumes these, and only these
         print(
             f"sweep: {len(stopped)} run(s) stopped from outside the sweep: "
             + ", ".join(r.name for r in stopped)
             + "; the same command resumes them",
             file=sys.stderr,
         )
-        return 1
-    return 0
+    return 1 if failed or stopped else 0
 
 
 if __name__ == "__main__":
