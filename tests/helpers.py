@@ -1,10 +1,12 @@
 """Shared helpers of the script tests: run a training script in a subprocess, load one as a module, check a run."""
 
 import importlib.util
+import json
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -24,11 +26,40 @@ def load_script(path: Path):
 
 
 def run_script(script: Path, args, runs_dir, name, check=True, timeout=300):
-    cmd = [sys.executable, str(script), *args, "--runs-dir", str(runs_dir), "--run-name", name]
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
+    """`python SCRIPT ARGS --runs-dir .. --run-name ..` from the repository root: its exit status and output.
+
+    A run that must succeed (check) runs in a fork of the warm script server (tests/script_server.py), which spares it
+    the interpreter start and imports; one that may fail runs in a fresh interpreter, so that its stderr is all a
+    user would see (an import-time warning included). REPARAM_TESTS_FRESH=1 runs every one fresh."""
+    argv = [str(script), *args, "--runs-dir", str(runs_dir), "--run-name", name]
+    if check and not os.environ.get("REPARAM_TESTS_FRESH"):
+        out = _server_run(argv, timeout)
+    else:
+        out = subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
     if check:
         assert out.returncode == 0, out.stderr[-3000:]
     return out
+
+
+_server = None
+
+
+def _server_run(argv, timeout):
+    global _server
+    if _server is None or _server.poll() is not None:
+        cmd = [sys.executable, str(ROOT / "tests" / "script_server.py")]
+        _server = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, cwd=ROOT, env=ENV, text=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        files = {k: os.path.join(tmp, k) for k in ("stdout", "stderr")}
+        _server.stdin.write(json.dumps({"argv": argv, "cwd": str(ROOT), "timeout": timeout, **files}) + "\n")
+        _server.stdin.flush()
+        line = _server.stdout.readline()
+        if not line:
+            raise RuntimeError(f"the script server died (exit status {_server.wait()}) running {argv}")
+        answer, (stdout, stderr) = json.loads(line), (Path(files[k]).read_text() for k in ("stdout", "stderr"))
+    if answer.get("timeout"):
+        raise subprocess.TimeoutExpired([sys.executable, *argv], timeout, stdout, stderr)
+    return subprocess.CompletedProcess([sys.executable, *argv], answer["returncode"], stdout, stderr)
 
 
 def cli_error(module, argv, capsys) -> tuple[int, str]:
