@@ -26,18 +26,24 @@ def load_script(path: Path):
 
 
 def run_script(script: Path, args, runs_dir, name, check=True, timeout=300):
-    """`python SCRIPT ARGS --runs-dir .. --run-name ..` from the repository root: its exit status and output.
-
-    A run that must succeed (check) runs in a fork of the warm script server (tests/script_server.py), which spares it
-    the interpreter start and imports; one that may fail runs in a fresh interpreter, so that its stderr is all a
-    user would see (an import-time warning included). REPARAM_TESTS_FRESH=1 runs every one fresh."""
+    """`python SCRIPT ARGS --runs-dir .. --run-name ..` from the repository root: its exit status and output. With
+    check it must succeed (`run_python`); without, it runs in a fresh interpreter, so that its stderr is all a user
+    would see (an import-time warning included)."""
     argv = [str(script), *args, "--runs-dir", str(runs_dir), "--run-name", name]
-    if check and not os.environ.get("REPARAM_TESTS_FRESH"):
-        out = _server_run(argv, timeout)
-    else:
-        out = subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
     if check:
-        assert out.returncode == 0, out.stderr[-3000:]
+        return run_python(argv, timeout)
+    return subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
+
+
+def run_python(argv, timeout=300):
+    """`python ARGV` from the repository root, which must exit 0, in a fork of the warm script server
+    (tests/script_server.py): the interpreter start and imports are spared. REPARAM_TESTS_FRESH=1: a fresh one."""
+    if os.environ.get("REPARAM_TESTS_FRESH"):
+        cmd = [sys.executable, *map(str, argv)]
+        out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
+    else:
+        out = _server_run([str(a) for a in argv], timeout)
+    assert out.returncode == 0, out.stderr[-3000:]
     return out
 
 

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from helpers import ENV, ROOT, load_script
+from helpers import ENV, ROOT, load_script, run_python
 
 import envs
 
@@ -660,9 +660,7 @@ def test_sweep_dry_run_and_bad_input(tmp_path, capsys):
 
 def test_figures_writes_the_benchmark_grid(tmp_path):
     out = tmp_path / "envs.png"
-    cmd = [sys.executable, str(ROOT / "experiments" / "figures.py"), "--out", str(out)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=ENV)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    run_python([ROOT / "experiments" / "figures.py", "--out", out], timeout=120)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
 
 
@@ -671,7 +669,7 @@ def test_figures_writes_the_benchmark_grid(tmp_path):
 def tiny_checkpoint(tmp_path_factory):
     """best.pt of a real 1000-step walker Reparam run."""
     runs = tmp_path_factory.mktemp("play")
-    cmd = [sys.executable, str(ROOT / "reparam_ppo_walker.py"), "--total-timesteps", "1000", "--eval-episodes", "1"]
+    cmd = [ROOT / "reparam_ppo_walker.py", "--total-timesteps", "1000", "--eval-episodes", "1"]
     cmd += [
         "--test-episodes",
         "1",
@@ -684,7 +682,7 @@ def tiny_checkpoint(tmp_path_factory):
         "--run-name",
         "r",
     ]
-    subprocess.run(cmd, check=True, capture_output=True, env=ENV, cwd=ROOT, timeout=300)
+    run_python(cmd)
     return runs / "r" / "best.pt"
 
 
@@ -858,8 +856,7 @@ def test_update_probe_prints_and_refuses_bad_input(tiny_checkpoint, capsys):
 def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint, capsys):
     flags = ["--env", "walker", "--repeats", "2", "--checkpoint", str(tiny_checkpoint), "--episodes", "3"]
     flags += ["--num-envs", "2", "--layouts", "1", "2"]
-    cmd = [sys.executable, str(ROOT / "experiments" / "bench_eval.py"), *flags]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=300).stdout
+    out = run_python([ROOT / "experiments" / "bench_eval.py", *flags]).stdout
     lines = out.splitlines()
     assert lines[0] == "walker: 3 E_eval episodes on 2 sub-envs, torch threads 1"
     rounds = [line for line in lines if line.startswith("round ")]
@@ -1078,7 +1075,7 @@ def test_carry_drops_the_weights_only_where_the_test_alone_is_left(tiny_checkpoi
     script = [sys.executable, str(ROOT / "reparam_ppo_walker.py"), "--resume", str(dest / "last.pt")]
     refused = subprocess.run([*script, "--total-timesteps", "2000"], capture_output=True, text=True, env=ENV, cwd=ROOT)
     assert refused.returncode == 2 and "holds no weights (a test-only checkpoint)" in refused.stderr, refused.stderr
-    subprocess.run(script, check=True, capture_output=True, env=ENV, cwd=ROOT, timeout=300)
+    run_python(script[1:])
     resumed = envs.read_results(dest / "results.json")
     for key in ("eval_curve", "curriculum_curve", "best_step", "test_episodes", "train_time_s"):
         assert resumed[key] == whole[key], key
