@@ -58,7 +58,7 @@ def test_a_run_past_its_timeout_is_killed_and_reported(tmp_path):
     script = tmp_path / "s.py"
     script.write_text("import time\nprint('started', flush=True)\ntime.sleep(60)\n")
     with pytest.raises(subprocess.TimeoutExpired) as info:
-        _server_run([str(script)], timeout=0.5)
+        _server_run([str(script)], timeout=3)
     assert info.value.output == "started\n"
     (tmp_path / "t.py").write_text("print('next')\n")
     assert _server_run([str(tmp_path / "t.py")], timeout=60).stdout == "next\n"  # the server goes on
