@@ -1,4 +1,5 @@
-"""Shared helpers of the script tests: run a training script in a subprocess, load one as a module, check a run."""
+"""Shared helpers of the script tests: run a script (in the warm script server or a fresh interpreter), load one as a
+module, check a run."""
 
 import importlib.util
 import json
