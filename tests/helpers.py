@@ -31,21 +31,20 @@ def run_script(script: Path, args, runs_dir, name, check=True, timeout=300):
     check it must succeed (`run_python`); without, it runs in a fresh interpreter, so that its stderr is all a user
     would see (an import-time warning included)."""
     argv = [str(script), *args, "--runs-dir", str(runs_dir), "--run-name", name]
-    if check:
-        return run_python(argv, timeout)
-    return subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
+    return run_python(argv, timeout) if check else _fresh_run(argv, timeout)
 
 
 def run_python(argv, timeout=300):
     """`python ARGV` from the repository root, which must exit 0, in a fork of the warm script server
     (tests/script_server.py): the interpreter start and imports are spared. REPARAM_TESTS_FRESH=1: a fresh one."""
-    if os.environ.get("REPARAM_TESTS_FRESH"):
-        cmd = [sys.executable, *map(str, argv)]
-        out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
-    else:
-        out = _server_run([str(a) for a in argv], timeout)
+    argv = [str(a) for a in argv]
+    out = _fresh_run(argv, timeout) if os.environ.get("REPARAM_TESTS_FRESH") else _server_run(argv, timeout)
     assert out.returncode == 0, out.stderr[-3000:]
     return out
+
+
+def _fresh_run(argv, timeout):
+    return subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
 
 
 _server = None
@@ -58,7 +57,7 @@ def _server_run(argv, timeout):
         _server = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, cwd=ROOT, env=ENV, text=True)
     with tempfile.TemporaryDirectory() as tmp:
         files = {k: os.path.join(tmp, k) for k in ("stdout", "stderr")}
-        _server.stdin.write(json.dumps({"argv": argv, "cwd": str(ROOT), "timeout": timeout, **files}) + "\n")
+        _server.stdin.write(json.dumps({"argv": argv, "timeout": timeout, **files}) + "\n")
         _server.stdin.flush()
         line = _server.stdout.readline()
         if not line:

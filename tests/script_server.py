@@ -1,11 +1,11 @@
 """A warm interpreter for the script tests (tests/helpers.py `run_script`): it imports once what every training script
 imports (torch and its optimizer's lazy torch._dynamo, gymnasium, tyro, TensorBoard, envs), then runs each requested
-script in a fork of itself, as `python SCRIPT ARGS` would run it: its own process, cwd, argv and sys.path[0], its
-output in two files, its exit status. A script run then costs its own work and not the 3-5 s of interpreter start and
-imports that a fresh process spends first (docs/performance.md). The server itself runs nothing but imports, so no
-thread and no OpenMP pool exists to be forked.
+script in a fork of itself, as `python SCRIPT ARGS` would run it from the server's cwd: its own process, argv and
+sys.path[0], its output in two files, its exit status. A script run then costs its own work, not the interpreter
+start and imports a fresh process spends first (2.6-4.4 s on a 2-vCPU AMD EPYC, docs/performance.md). The server
+itself runs nothing but imports, so no thread and no OpenMP pool exists to be forked.
 
-Requests are JSON lines on stdin: {"argv": [script, *args], "cwd": dir, "stdout": file, "stderr": file, "timeout": s};
+Requests are JSON lines on stdin: {"argv": [script, *args], "stdout": file, "stderr": file, "timeout": s};
 each answer is a JSON line {"returncode": n} (-signal where a signal ended it, as subprocess reports) or
 {"timeout": true} (the run and its process group were killed). EOF on stdin ends the server."""
 
@@ -42,7 +42,6 @@ def run_child(req, channels):
         new = os.open(path, flags | (os.O_CREAT | os.O_TRUNC if fd else 0), 0o644)
         os.dup2(new, fd)
         os.close(new)
-    os.chdir(req["cwd"])
     script = os.path.abspath(req["argv"][0])
     sys.argv, sys.path[0] = list(req["argv"]), os.path.dirname(script)
     code = 0
