@@ -19,6 +19,9 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
 * ``paired_<env>.md`` / ``.tex``: every method against Vanilla and Random on the seeds both ran, seed by seed:
   the mean of the per-seed differences with a paired bootstrap CI, and on how many seeds the method was ahead
   (the seed's own luck, shared by both methods of a seed, drops out of the difference);
+* ``variants_<env>.md`` / ``.tex`` (only where a report holds a variant and the method it varies, e.g.
+  ``reparam+normalized`` and ``reparam``): each variant against that method on the seeds both ran, paired as above,
+  so what one option changes is read seed by seed;
 * ``iqm_ci_<env>.md`` / ``.tex`` / ``.png``: the IQM of each method with a 95% stratified-bootstrap confidence
   interval (seeds resampled, then the episodes within each seed);
 * ``eval_curves_<env>.png``: E_eval return during training: every method's mean over seeds, smoothed (paper figure
@@ -480,6 +483,30 @@ def paired_comparisons(env: str, methods: list, found: dict, seeds: list, n_boot
     return out
 
 
+def parent_method(method: str) -> str | None:
+    """The method a variant varies by its last option (``reparam-m+normalized`` -> ``reparam-m``); None for a base."""
+    return method.rsplit("+", 1)[0] if "+" in method else None
+
+
+def variant_comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, boot_seed: int) -> dict:
+    """``{variant: {parent, seeds, diff, low, high, wins}}``: each variant against the method it varies (both in
+    ``methods``) on the seeds where both have test episodes (at least three), as ``paired_comparisons``."""
+    out = {}
+    for m in methods:
+        parent = parent_method(m)
+        if parent not in methods:
+            continue
+        both = [s for s in seeds if all(s in found.get(k, {}) and found[k][s]["test_episodes"] for k in (m, parent))]
+        if len(both) < 3:
+            continue
+        a, b = (seed_returns([found[k][s] for s in both]) for k in (m, parent))
+        rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{m}-{parent}/variant".encode()]))
+        diff, low, high = bootstrap_paired_difference(a, b, n_boot=n_boot, rng=rng)
+        wins = int(sum(x.mean() > y.mean() for x, y in zip(a, b)))
+        out[m] = {"parent": parent, "seeds": both, "diff": diff, "low": low, "high": high, "wins": wins}
+    return out
+
+
 def curve_stats(curves: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per step (union over seeds): mean, SEM (ddof 1; 0 with one seed) and number of seeds, of ``{step: value}``."""
     steps = np.array(sorted(set().union(*curves))) if curves else np.array([])
@@ -537,6 +564,9 @@ def build(grid, envs_wanted, methods_wanted, seeds_wanted, n_boot: int, boot_see
         summary[env]["commits"] = commits
         summary[env]["comparisons"] = comparisons(env, methods, found, seeds, n_boot, boot_seed)
         summary[env]["paired"] = paired_comparisons(env, methods, found, seeds, n_boot, boot_seed)
+        variants = variant_comparisons(env, methods, found, seeds, n_boot, boot_seed)
+        if variants:  # only where a report holds a variant beside its method (older reports stay as they were)
+            summary[env]["variants"] = variants
     return summary
 
 
@@ -779,6 +809,24 @@ def paired_table(env: str, s: dict, n_boot: int, boot_seed: int):
             cells += [f"{signed(c['diff'])} [{signed(c['low'])}, {signed(c['high'])}]", f"{c['wins']}/{len(c['seeds'])}"]
         rows.append(cells)
     return caption, header, rows, first_ablation(env, s)
+
+
+def variants_table(env: str, s: dict, n_boot: int, boot_seed: int):
+    """Each variant against the method it varies, seed by seed, on the seeds both ran."""
+    caption = (
+        f"{ENV_TITLES.get(env, env)}: each variant against the method it varies by one option, on the same seeds. "
+        "Δ: the mean over the seeds both ran (at least three) of the per-seed difference of mean test returns "
+        f"(variant minus method), with a 95% paired bootstrap CI ({n_boot} resamples, generator seed {boot_seed}; the "
+        "seeds resampled together for both, then the episodes within each seed). Ahead: on how many of those seeds "
+        f"the variant's mean test return is the higher. A CI that holds 0 does not separate the two. {episodes_note(s)}."
+    )
+    header = ["variant", "against", "seeds", "Δ, same seeds [95% CI]", "ahead"]
+    rows = []
+    for m, c in s["variants"].items():
+        seeds = ", ".join(map(str, c["seeds"]))
+        diff = f"{signed(c['diff'])} [{signed(c['low'])}, {signed(c['high'])}]"
+        rows.append([label(m), label(c["parent"]), seeds, diff, f"{c['wins']}/{len(c['seeds'])}"])
+    return caption, header, rows, None
 
 
 def markdown(caption: str, header: list, rows: list, first_ablation) -> str:
@@ -1032,6 +1080,8 @@ def generate(args, out: Path, envs_wanted, methods, seeds) -> int:
             f"selection_{env}": selection_table(env, s),
             f"runs_{env}": runs_table(env, s),
         }
+        if s.get("variants"):
+            tables[f"variants_{env}"] = variants_table(env, s, args.bootstrap, args.bootstrap_seed)
         for name, (caption, header, rows, first_ablation) in tables.items():
             md = markdown(caption, header, rows, first_ablation)
             (out / f"{name}.md").write_text(md)

@@ -123,6 +123,31 @@ def test_a_variant_of_a_method_is_a_row_of_its_own_after_its_base(tmp_path):
         report.main([*argv[:2], "--out", str(tmp_path / "o3"), "--methods", "reparam+fast"])
 
 
+def test_each_variant_is_compared_with_the_method_it_varies_on_the_seeds_both_ran(tmp_path):
+    """reparam on seeds 1-4, reparam+normalized on 2-5 (+30, +30, -10 on the three shared seeds), its +pull on
+    2-4 (-5 against normalized on each): the variants table pairs each with its one-option parent. A report without
+    such a pair writes no variants table (older reports stay as they were)."""
+    runs = tmp_path / "runs"
+    for seed in (1, 2, 3, 4):
+        write_run(runs / "paper", "reparam", seed, 10.0 * seed, 60.0)
+    for seed, shift in ((2, 50.0), (3, 60.0), (4, 30.0), (5, 0.0)):
+        write_run(runs / "norm", "reparam", seed, shift, 60.0, bound_rule="normalized")
+    for seed, shift in ((2, 45.0), (3, 55.0), (4, 25.0)):
+        write_run(runs / "pull", "reparam", seed, shift, 60.0, bound_rule="normalized", beta_pull=True)
+    s = run_report(runs, tmp_path / "out", "--no-figures")["envs"]["walker"]
+    norm, pull = s["variants"]["reparam+normalized"], s["variants"]["reparam+normalized+pull"]
+    assert norm["parent"] == "reparam" and norm["seeds"] == [2, 3, 4] and norm["wins"] == 2
+    assert norm["diff"] == pytest.approx((30.0 + 30.0 - 10.0) / 3) and norm["low"] < norm["diff"] < norm["high"]
+    assert pull["parent"] == "reparam+normalized" and pull["diff"] == pytest.approx(-5.0) and pull["wins"] == 0
+    assert "reparam" not in s["variants"]  # a base method is no variant
+    table = tmp_path / "out" / "variants_walker.md"
+    assert md_row(table, "Reparam (normalized)")[1:3] == ["Reparam", "2, 3, 4"]
+    cells = md_row(table, "Reparam (normalized, beta pull)")
+    assert cells[1:3] == ["Reparam (normalized)", "2, 3, 4"] and cells[3].startswith("-5 [") and cells[4] == "0/3"
+    alone = run_report(runs / "norm", tmp_path / "alone", "--no-figures")["envs"]["walker"]
+    assert "variants" not in alone and not (tmp_path / "alone" / "variants_walker.md").exists()
+
+
 def test_report_numbers(synthetic, tmp_path, capsys):
     summary = run_report(synthetic, tmp_path)
     s = summary["envs"]["walker"]
