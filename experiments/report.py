@@ -15,7 +15,8 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
 * ``by_param_<env>.md`` / ``.tex``: the test return by parameter (each parameter's range in thirds), which shows
   where on the test set a method fails;
 * ``orderings_<env>.md`` / ``.tex``: which of the paper's orderings hold here: every method's reward minus the
-  paper's best method's and minus Vanilla's, with a bootstrap CI, beside the paper's difference;
+  paper's best method's (and each of its variants'), Vanilla's and Random's, with a bootstrap CI, beside the
+  paper's difference;
 * ``paired_<env>.md`` / ``.tex``: every method against Vanilla and Random on the seeds both ran, seed by seed:
   the mean of the per-seed differences with a paired bootstrap CI, and on how many seeds the method was ahead
   (the seed's own luck, shared by both methods of a seed, drops out of the difference);
@@ -432,14 +433,17 @@ def ordering(low: float, high: float, paper: float | None) -> str:
 
 def comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, boot_seed: int) -> dict:
     """``{reference: {method: {diff, low, high, paper, ordering, paper_in_ci}}}``: every method's reward minus the
-    reference's, with a bootstrap CI, against the paper's difference; references: the paper's best method, Vanilla
-    and Random (domain randomisation, the method a curriculum has to beat), where they were run."""
+    reference's, with a bootstrap CI, against the paper's difference; references: the paper's best method and its
+    variants (the paper's claim is about the method, whichever option it ran with), Vanilla and Random (domain
+    randomisation, the method a curriculum has to beat), where they were run."""
     returns = {}
     for m in methods:
         runs = [found[m][s] for s in seeds if s in found.get(m, {})]
         returns[m] = [x for x in seed_returns(runs) if x.size]
     paper = PAPER.get(env, {})
-    wanted = (paper_best(env, methods), "vanilla", "random")
+    best = paper_best(env, methods)
+    variants = [m for m in methods if best is not None and m != best and base_method(m) == best]  # Reparam (normalized)
+    wanted = (best, *variants, "vanilla", "random")
     references = [r for r in dict.fromkeys(wanted) if r in methods and returns[r]]
     out = {}
     for ref in references:
@@ -750,7 +754,7 @@ def paper_table(env: str, s: dict):
 
 
 def orderings_table(env: str, s: dict, n_boot: int, boot_seed: int):
-    """The paper's orderings against ours: each method's reward minus the paper's best method's, and minus Vanilla's."""
+    """The paper's orderings against ours: each method's reward minus each reference's (``comparisons``)."""
     refs = list(s["comparisons"])
     caption = (
         f"{ENV_TITLES.get(env, env)}: which of the paper's orderings hold here. Δ: the row's reward minus the "

@@ -116,6 +116,10 @@ def test_a_variant_of_a_method_is_a_row_of_its_own_after_its_base(tmp_path):
     row = md_row(orderings, "Reparam (normalized)")
     assert row[1].startswith("+50") and row[2] == "n/a"  # against its own base: the paper says nothing
     assert "Δ vs Random [95% CI]" in orderings.read_text()
+    # the paper's best method under each of its options is a reference: the paper's rule against the normalized one
+    assert list(s["comparisons"]) == ["reparam", "reparam+normalized", "reparam+normalized+pull", "random"]
+    assert s["comparisons"]["reparam+normalized"]["reparam"]["diff"] == pytest.approx(-50.0)
+    assert md_row(orderings, "Random")[5].startswith("-10 [")  # Random 40 against Reparam (normalized) 50
     assert md_row(tmp_path / "out" / "paper_walker.md", "Reparam (normalized, beta pull)")[1].endswith("/ 127 ± 136")
     assert report.main([*argv[:2], "--out", str(tmp_path / "o2"), "--methods", "reparam+normalized", "--no-figures"]) == 0
     assert json.loads((tmp_path / "o2" / "summary.json").read_text())["envs"]["walker"]["methods"] == ["reparam+normalized"]
