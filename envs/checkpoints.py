@@ -27,6 +27,10 @@ def load_checkpoint(path) -> dict:
 # screened on CarRacing and left: docs/design.md; the commit named below is the last that has them)
 RETIRED_OPTIONS = {"policy": "gaussian", "norm_reward": False}
 RETIRED_AFTER = "ca36158"
+# options added since, each with the behaviour a run had before the option existed: a checkpoint saved without one
+# resumes with that value, not with today's default (the walker's bound rule became normalized after runs had
+# trained under the paper's)
+ADDED_OPTIONS = {"bound_rule": "paper", "beta_pull": False}
 
 
 def current_args(saved: dict, what: str) -> dict:
@@ -59,7 +63,9 @@ def resume_args(args, args_class):
         overrides = {"resume": args.resume, "runs_dir": runs_dir, "run_name": run_name}
         if args.total_timesteps is not None:
             overrides["total_timesteps"] = args.total_timesteps
-        args = args_class(**{**current_args(ckpt["args"], args.resume), **overrides})
+        fields = {f.name for f in dataclasses.fields(args_class)}
+        before = {k: v for k, v in ADDED_OPTIONS.items() if k in fields}  # for a checkpoint older than the option
+        args = args_class(**{**before, **current_args(ckpt["args"], args.resume), **overrides})
         if ckpt.get("test_only") and not only_the_test_left({**ckpt, "args": dataclasses.asdict(args)}):
             raise UsageError(
                 f"{args.resume} holds no weights (a test-only checkpoint): it can run its run's final test, "

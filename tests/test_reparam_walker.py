@@ -351,6 +351,22 @@ def test_a_checkpoint_of_a_retired_option_is_refused_by_name(tmp_path, smoke_run
     assert not (run_dir / "results.json").exists()
 
 
+@SHARED
+def test_a_checkpoint_older_than_an_option_resumes_with_the_behaviour_it_had(rp, tmp_path, smoke_run):
+    """A last.pt saved before --bound-rule and --beta-pull existed trained under the paper's rule with the paper's
+    sign: it resumes so, not under today's default (normalized); one that names its rule keeps it."""
+    run_dir = copy_run(smoke_run, tmp_path)
+    ckpt = envs.load_checkpoint(run_dir / "last.pt")
+    assert ckpt["args"]["bound_rule"] == "normalized" and rp.Args().bound_rule == "normalized"
+    old = {k: v for k, v in ckpt["args"].items() if k not in ("bound_rule", "beta_pull")}
+    envs.save_atomic({**ckpt, "args": old}, run_dir / "last.pt")
+    args, _ = envs.resume_args(rp.Args(resume=str(run_dir / "last.pt")), rp.Args)
+    assert args.bound_rule == "paper" and args.beta_pull is False
+    assert args.curriculum_lr == ckpt["args"]["curriculum_lr"]  # saved values stay the run's own
+    envs.save_atomic(ckpt, run_dir / "last.pt")
+    assert envs.resume_args(rp.Args(resume=str(run_dir / "last.pt")), rp.Args)[0].bound_rule == "normalized"
+
+
 def test_phase_timer_adds_to_a_resumed_runs_totals():
     timer = envs.PhaseTimer(["env", "eval"], {"eval": 5.0})
     timer.lap()
