@@ -22,6 +22,7 @@ import envs  # noqa: E402
 ENV_DEFAULTS = {
     "carracing": {
         "env_id": "CarRacingObstacles-v0",
+        "bound_rule": "paper",  # as reparam_ppo_carracing.py until its candidate PPO is validated
         "learning_rate": 5e-4,
         "async_envs": True,
         "torch_threads": 2,
@@ -31,6 +32,7 @@ ENV_DEFAULTS = {
     },
     "walker": {
         "env_id": "BipedalWalkerTerrain-v0",
+        "bound_rule": "normalized",  # as reparam_ppo_walker.py: one rule for every method a walker grid runs
         "learning_rate": 3e-4,
         "async_envs": False,
         "torch_threads": 1,
@@ -96,9 +98,9 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """if toggled, the Nature CNN runs in bfloat16 (autocast; weights and optimizer state stay fp32; docs/performance.md)"""
 
     # Curriculum arguments (paper "Curriculum Critic" and baseline "Reparam-R Curriculum", tables 3-4)
-    bound_rule: Literal["paper", "normalized"] = "paper"
-    """the bound step: paper (in raw units, as the paper writes it) or normalized (in each parameter's [0, 1]
-    coordinates, scaled by the gradient's running RMS: docs/design.md)"""
+    bound_rule: Optional[Literal["paper", "normalized"]] = None
+    """the bound step (default: walker normalized, as Reparam's there; carracing paper): normalized (in each
+    parameter's [0, 1] coordinates, scaled by the gradient's running RMS: docs/design.md) or paper (in raw units)"""
     curriculum_lr: Optional[float] = None
     """the curriculum ("critic") learning rate lr (default: paper 2e-4; normalized 0.01, a fraction of the range)"""
     curriculum_lr_ratio: Optional[tuple[float, ...]] = None
@@ -123,6 +125,8 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     def __post_init__(self):  # the defaults that depend on --env: every field left at None takes its env's value
         if self.env not in ENV_DEFAULTS:  # tyro rejects it on the command line; this is for Args built in Python
             raise envs.UsageError(f"--env must be one of {sorted(ENV_DEFAULTS)}, got {self.env!r}")
+        if self.bound_rule is None:
+            self.bound_rule = ENV_DEFAULTS[self.env]["bound_rule"]
         if self.bound_rule not in RULE_DEFAULTS:
             raise envs.UsageError(f"--bound-rule must be one of {sorted(RULE_DEFAULTS)}, got {self.bound_rule!r}")
         if self.bound_rule == "normalized" and self.curriculum_lr_ratio is None:

@@ -80,7 +80,14 @@ def test_args_take_the_envs_defaults(bl, name, env):
     )
     if name in ("frontier", "reverse"):
         sp = envs.param_space(env)
-        assert args.curriculum_lr_ratio == {"carracing": (1.0, 8.0), "walker": (2.0, 4.0, 1.0)}[env]
+        # the bound rule of the env's Reparam script: the walker's normalized (one lr, ratios 1), CarRacing's the paper's
+        assert args.bound_rule == {"carracing": "paper", "walker": "normalized"}[env]
+        assert args.curriculum_lr == {"carracing": 2e-4, "walker": 0.01}[env]
+        assert args.curriculum_lr_ratio == {"carracing": (1.0, 8.0), "walker": (1.0, 1.0, 1.0)}[env]
+        paper = m.Args(env=env, bound_rule="paper")
+        assert paper.curriculum_lr == 2e-4
+        assert paper.curriculum_lr_ratio == {"carracing": (1.0, 8.0), "walker": (2.0, 4.0, 1.0)}[env]
+        envs.check_args(paper, m.curriculum_checks)
         assert args.beta == (1.0 if env == "carracing" else 0.0)
         bound = sp.init_bound if name == "frontier" else sp.reverse_init_bound
         assert args.init_bound == tuple(bound.tolist())
@@ -88,7 +95,6 @@ def test_args_take_the_envs_defaults(bl, name, env):
         assert args.delta == {"carracing": (0.001, 0.0001), "walker": (0.001, 0.0001, 0.0001)}[env]
     envs.check_args(args, m.curriculum_checks)  # the defaults are valid
     if name in ("frontier", "reverse"):
-        assert args.bound_rule == "paper" and args.curriculum_lr == 2e-4
         norm = m.Args(env=env, bound_rule="normalized")
         assert norm.curriculum_lr == 0.01 and norm.curriculum_lr_ratio == (1.0,) * envs.param_space(env).dim
         envs.check_args(norm, m.curriculum_checks)
