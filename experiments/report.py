@@ -881,6 +881,20 @@ def _moving_average(y: np.ndarray, k: int) -> np.ndarray:
     return (c[1:] - c[lo]) / (np.arange(y.size) + 1 - lo)
 
 
+def line_styles(methods: list) -> dict:
+    """``{method: (colour index, line style)}`` of the curves: a variant after the method it varies takes that
+    method's colour, dashed; every other method the next colour, solid (so a report without variants keeps the
+    colours it had)."""
+    style, k = {}, 0
+    for m in methods:
+        parent = parent_method(m)
+        if parent in style:
+            style[m] = (style[parent][0], "--")
+        else:
+            style[m], k = (k, "-"), k + 1
+    return style
+
+
 def plot_eval_curves(env: str, s: dict, grid: dict, path: Path) -> None:
     """Top: every method's mean over seeds, smoothed (the paper's figure 4). Below: one panel per method with the
     unsmoothed mean ± 1 SEM over seeds and each seed thin (its appendix figures), on a shared y axis."""
@@ -892,14 +906,15 @@ def plot_eval_curves(env: str, s: dict, grid: dict, path: Path) -> None:
     spec = fig.add_gridspec(1 + grid_rows, cols, height_ratios=[1.8] + [1.0] * grid_rows)
     top = fig.add_subplot(spec[0, :])
     colors = plt.get_cmap("tab10")
+    style = line_styles([r["method"] for r in rows])
     panels = []
     for i, row in enumerate(rows):
         curves = [{int(st): float(m) for st, m, _ in grid[env][row["method"]][seed]["eval_curve"]} for seed in row["seeds"]]
         steps, mean, sem, _ = curve_stats([c for c in curves if c])
         if steps.size == 0:
             continue
-        color = colors(i % 10)
-        top.plot(steps, _moving_average(mean, SMOOTH), color=color, label=row_label(row), linewidth=1.4)
+        color, line = colors(style[row["method"]][0] % 10), style[row["method"]][1]
+        top.plot(steps, _moving_average(mean, SMOOTH), color=color, linestyle=line, label=row_label(row), linewidth=1.4)
         ax = fig.add_subplot(spec[1 + i // cols, i % cols], sharey=panels[0] if panels else None)
         panels.append(ax)
         for c in curves:

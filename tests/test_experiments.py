@@ -127,6 +127,17 @@ def test_a_variant_of_a_method_is_a_row_of_its_own_after_its_base(tmp_path):
         report.main([*argv[:2], "--out", str(tmp_path / "o3"), "--methods", "reparam+fast"])
 
 
+def test_a_variant_curve_takes_its_methods_colour_dashed():
+    styles = report.line_styles(["vanilla", "reparam", "reparam+normalized", "reparam+normalized+pull", "random+x"])
+    assert styles == {
+        "vanilla": (0, "-"),
+        "reparam": (1, "-"),
+        "reparam+normalized": (1, "--"),
+        "reparam+normalized+pull": (1, "--"),
+        "random+x": (2, "-"),  # its method is not in the report: a colour of its own
+    }
+
+
 def test_each_variant_is_compared_with_the_method_it_varies_on_the_seeds_both_ran(tmp_path):
     """reparam on seeds 1-4, reparam+normalized on 2-5 (+30, +30, -10 on the three shared seeds), its +pull on
     2-4 (-5 against normalized on each): the variants table pairs each with its one-option parent. A report without
