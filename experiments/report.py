@@ -882,14 +882,16 @@ def _moving_average(y: np.ndarray, k: int) -> np.ndarray:
 
 
 def line_styles(methods: list) -> dict:
-    """``{method: (colour index, line style)}`` of the curves: a variant after the method it varies takes that
-    method's colour, dashed; every other method the next colour, solid (so a report without variants keeps the
-    colours it had)."""
-    style, k = {}, 0
+    """``{method: (colour index, line style)}`` of the curves: a variant after the method it varies (by its last
+    option) takes that method's colour, each variant of one colour its own dash; every other method the next
+    colour, solid (so a report without variants keeps the colours it had)."""
+    style, k, shared = {}, 0, {}
     for m in methods:
         parent = parent_method(m)
         if parent in style:
-            style[m] = (style[parent][0], "--")
+            colour = style[parent][0]
+            shared[colour] = shared.get(colour, 0) + 1
+            style[m] = (colour, ("--", ":", "-.")[(shared[colour] - 1) % 3])
         else:
             style[m], k = (k, "-"), k + 1
     return style

@@ -133,7 +133,7 @@ def test_a_variant_curve_takes_its_methods_colour_dashed():
         "vanilla": (0, "-"),
         "reparam": (1, "-"),
         "reparam+normalized": (1, "--"),
-        "reparam+normalized+pull": (1, "--"),
+        "reparam+normalized+pull": (1, ":"),  # a second variant of that colour: a dash of its own
         "random+x": (2, "-"),  # its method is not in the report: a colour of its own
     }
 
