@@ -466,24 +466,32 @@ def comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, 
     return out
 
 
+def paired_comparison(env: str, m: str, ref: str, found: dict, seeds: list, n_boot: int, boot_seed: int, tag: str):
+    """``{seeds, diff, low, high, wins}`` of method ``m`` against ``ref`` on the seeds where both have test episodes,
+    by ``bootstrap_paired_difference`` (the generator keyed by both names and ``tag``); wins: the seeds on which
+    ``m``'s mean test return is the higher. None with fewer than three such seeds."""
+    both = [s for s in seeds if all(s in found.get(k, {}) and found[k][s]["test_episodes"] for k in (m, ref))]
+    if len(both) < 3:
+        return None
+    a, b = (seed_returns([found[k][s] for s in both]) for k in (m, ref))
+    rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{m}-{ref}/{tag}".encode()]))
+    diff, low, high = bootstrap_paired_difference(a, b, n_boot=n_boot, rng=rng)
+    wins = int(sum(x.mean() > y.mean() for x, y in zip(a, b)))
+    return {"seeds": both, "diff": diff, "low": low, "high": high, "wins": wins}
+
+
 def paired_comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, boot_seed: int) -> dict:
     """``{reference: {method: {seeds, diff, low, high, wins}}}``: every method against Vanilla and Random on the
-    seeds where both have test episodes (at least three), by ``bootstrap_paired_difference``; wins: the seeds on which
-    the method's mean test return is the higher."""
+    seeds both ran (at least three), by ``paired_comparison``."""
     out = {}
     for ref in ("vanilla", "random"):
         if ref not in methods:
             continue
         out[ref] = {}
         for m in methods:
-            both = [s for s in seeds if all(s in found.get(k, {}) and found[k][s]["test_episodes"] for k in (m, ref))]
-            if m == ref or len(both) < 3:
-                continue
-            a, b = (seed_returns([found[k][s] for s in both]) for k in (m, ref))
-            rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{m}-{ref}/paired".encode()]))
-            diff, low, high = bootstrap_paired_difference(a, b, n_boot=n_boot, rng=rng)
-            wins = int(sum(x.mean() > y.mean() for x, y in zip(a, b)))
-            out[ref][m] = {"seeds": both, "diff": diff, "low": low, "high": high, "wins": wins}
+            c = None if m == ref else paired_comparison(env, m, ref, found, seeds, n_boot, boot_seed, "paired")
+            if c is not None:
+                out[ref][m] = c
     return out
 
 
@@ -494,20 +502,13 @@ def parent_method(method: str) -> str | None:
 
 def variant_comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, boot_seed: int) -> dict:
     """``{variant: {parent, seeds, diff, low, high, wins}}``: each variant against the method it varies (both in
-    ``methods``) on the seeds where both have test episodes (at least three), as ``paired_comparisons``."""
+    ``methods``) on the seeds both ran (at least three), by ``paired_comparison``."""
     out = {}
     for m in methods:
         parent = parent_method(m)
-        if parent not in methods:
-            continue
-        both = [s for s in seeds if all(s in found.get(k, {}) and found[k][s]["test_episodes"] for k in (m, parent))]
-        if len(both) < 3:
-            continue
-        a, b = (seed_returns([found[k][s] for s in both]) for k in (m, parent))
-        rng = np.random.default_rng(np.random.SeedSequence([boot_seed, *f"{env}/{m}-{parent}/variant".encode()]))
-        diff, low, high = bootstrap_paired_difference(a, b, n_boot=n_boot, rng=rng)
-        wins = int(sum(x.mean() > y.mean() for x, y in zip(a, b)))
-        out[m] = {"parent": parent, "seeds": both, "diff": diff, "low": low, "high": high, "wins": wins}
+        c = paired_comparison(env, m, parent, found, seeds, n_boot, boot_seed, "variant") if parent in methods else None
+        if c is not None:
+            out[m] = {"parent": parent, **c}
     return out
 
 
