@@ -34,8 +34,8 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """the id of the environment"""
     total_timesteps: Optional[int] = None
     """total timesteps of the experiments (default 1M; a resumed run keeps its own unless this is given)"""
-    learning_rate: float = 5e-4
-    """the learning rate of the optimizer (paper table 3)"""
+    learning_rate: float = 1e-4
+    """the learning rate of the optimizer (the paper's 5e-4, table 3, collapses the policy: docs/design.md)"""
     num_envs: int = 4
     """the number of parallel game environments"""
     num_steps: int = 250
@@ -44,8 +44,8 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """if toggled, the envs run in subprocesses (AsyncVectorEnv) instead of in this process"""
     max_episode_steps: Optional[int] = None
     """override the env's time limit (1000); for smoke tests only"""
-    anneal_lr: bool = False
-    """toggle learning rate annealing for policy and value networks (off: SB3's constant rate)"""
+    anneal_lr: bool = True
+    """toggle learning rate annealing for policy and value networks (off: the paper's and SB3's constant rate)"""
     gamma: float = 0.99
     """the discount factor gamma"""
     gae_lambda: float = 0.95
@@ -72,9 +72,9 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """if toggled, the Nature CNN runs in bfloat16 (autocast; weights and optimizer state stay fp32; docs/performance.md)"""
 
     # Curriculum arguments (paper §4.2 "Curriculum Critic", table 3)
-    bound_rule: Literal["paper", "normalized"] = "paper"
-    """the bound step: paper (in raw units, as the paper writes it) or normalized (in each parameter's [0, 1]
-    coordinates, scaled by the gradient's running RMS: docs/design.md)"""
+    bound_rule: Literal["paper", "normalized"] = "normalized"
+    """the bound step: normalized (in each parameter's [0, 1] coordinates, scaled by the gradient's running RMS:
+    docs/design.md; the walker's default) or paper (in raw units, as the paper writes it)"""
     curriculum_lr: Optional[float] = None
     """the curriculum ("critic") learning rate lr (default: paper 2e-4; normalized 0.01, a fraction of the range)"""
     curriculum_lr_ratio: Optional[tuple[float, ...]] = None

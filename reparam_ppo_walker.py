@@ -45,7 +45,7 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     max_episode_steps: Optional[int] = None
     """override the env's time limit (1600); for smoke tests only"""
     anneal_lr: bool = False
-    """toggle learning rate annealing for policy and value networks (off: SB3's constant rate)"""
+    """toggle learning rate annealing for policy and value networks (off: the paper's and SB3's constant rate)"""
     gamma: float = 0.99
     """the discount factor gamma"""
     gae_lambda: float = 0.95

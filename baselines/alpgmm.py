@@ -6,7 +6,7 @@ import random
 import sys
 import time
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -19,10 +19,10 @@ from torch.distributions.normal import Normal
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # `python baselines/x.py`: envs/ is one up
 import envs  # noqa: E402
 
-# the defaults that depend on --env (paper tables 3-4): each fills the Args field of that name left at None
+# the defaults that depend on --env (paper tables 3-4, CarRacing's PPO aside): each fills the Args field left at None
 ENV_DEFAULTS = {
-    "carracing": {"env_id": "CarRacingObstacles-v0", "learning_rate": 5e-4, "async_envs": True, "torch_threads": 2},
-    "walker": {"env_id": "BipedalWalkerTerrain-v0", "learning_rate": 3e-4, "async_envs": False, "torch_threads": 1},
+    "carracing": dict(env_id="CarRacingObstacles-v0", learning_rate=1e-4, anneal_lr=True, async_envs=True, torch_threads=2),
+    "walker": dict(env_id="BipedalWalkerTerrain-v0", learning_rate=3e-4, anneal_lr=False, async_envs=False, torch_threads=1),
 }
 
 
@@ -44,7 +44,7 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     total_timesteps: Optional[int] = None
     """total timesteps of the experiments (default 1M; a resumed run keeps its own unless this is given)"""
     learning_rate: Optional[float] = None
-    """the learning rate of the optimizer (default: carracing 5e-4, walker 3e-4; paper tables 3-4)"""
+    """the learning rate of the optimizer (default: carracing 1e-4, walker 3e-4; the paper's carracing 5e-4: docs/design.md)"""
     num_envs: int = 4
     """the number of parallel game environments"""
     num_steps: int = 250
@@ -53,8 +53,8 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """True: the envs run in subprocesses (AsyncVectorEnv), False: in this process (default: carracing True, walker False)"""
     max_episode_steps: Optional[int] = None
     """override the env's time limit (carracing 1000, walker 1600); for smoke tests only"""
-    anneal_lr: bool = False
-    """toggle learning rate annealing for policy and value networks (off: SB3's constant rate)"""
+    anneal_lr: Annotated[Optional[bool], tyro.conf.DisallowNone] = None
+    """toggle learning rate annealing for policy and value networks (default: carracing on, walker off as the paper)"""
     gamma: float = 0.99
     """the discount factor gamma"""
     gae_lambda: float = 0.95

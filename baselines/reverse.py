@@ -5,7 +5,7 @@ import random
 import sys
 import time
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -18,15 +18,16 @@ from torch.distributions.normal import Normal
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # `python baselines/x.py`: envs/ is one up
 import envs  # noqa: E402
 
-# the defaults that depend on --env (paper tables 3-4): each fills the Args field of that name left at None
+# the defaults that depend on --env (paper tables 3-4, CarRacing's PPO aside): each fills the Args field left at None
 ENV_DEFAULTS = {
     "carracing": {
         "env_id": "CarRacingObstacles-v0",
-        "bound_rule": "paper",  # as reparam_ppo_carracing.py until its candidate PPO is validated
-        "learning_rate": 5e-4,
+        "bound_rule": "normalized",  # as reparam_ppo_carracing.py: one rule for every method a grid runs
+        "learning_rate": 1e-4,
+        "anneal_lr": True,
         "async_envs": True,
         "torch_threads": 2,
-        "curriculum_lr_ratio": (1.0, 8.0),  # kappa:p (table 3)
+        "curriculum_lr_ratio": (1.0, 8.0),  # kappa:p (table 3), with --bound-rule paper
         "beta": 1.0,  # table 3's Reparam-R row (the best Reparam on CarRacing, Reparam-M)
         "init_bound": tuple(envs.param_space("carracing").reverse_init_bound.tolist()),  # (0.70, 0.129), table 3
     },
@@ -34,9 +35,10 @@ ENV_DEFAULTS = {
         "env_id": "BipedalWalkerTerrain-v0",
         "bound_rule": "normalized",  # as reparam_ppo_walker.py: one rule for every method a walker grid runs
         "learning_rate": 3e-4,
+        "anneal_lr": False,
         "async_envs": False,
         "torch_threads": 1,
-        "curriculum_lr_ratio": (2.0, 4.0, 1.0),  # f:rho:s (table 4)
+        "curriculum_lr_ratio": (2.0, 4.0, 1.0),  # f:rho:s (table 4), with --bound-rule paper
         "beta": 0.0,  # table 4's Reparam-R row (the best Reparam on the walker, Reparam)
         "init_bound": tuple(envs.param_space("walker").reverse_init_bound.tolist()),  # (2.9, 0.18, 0.009), table 4
     },
@@ -61,7 +63,7 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     total_timesteps: Optional[int] = None
     """total timesteps of the experiments (default 1M; a resumed run keeps its own unless this is given)"""
     learning_rate: Optional[float] = None
-    """the learning rate of the optimizer (default: carracing 5e-4, walker 3e-4; paper tables 3-4)"""
+    """the learning rate of the optimizer (default: carracing 1e-4, walker 3e-4; the paper's carracing 5e-4: docs/design.md)"""
     num_envs: int = 4
     """the number of parallel game environments"""
     num_steps: int = 250
@@ -70,8 +72,8 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """True: the envs run in subprocesses (AsyncVectorEnv), False: in this process (default: carracing True, walker False)"""
     max_episode_steps: Optional[int] = None
     """override the env's time limit (carracing 1000, walker 1600); for smoke tests only"""
-    anneal_lr: bool = False
-    """toggle learning rate annealing for policy and value networks (off: SB3's constant rate)"""
+    anneal_lr: Annotated[Optional[bool], tyro.conf.DisallowNone] = None
+    """toggle learning rate annealing for policy and value networks (default: carracing on, walker off as the paper)"""
     gamma: float = 0.99
     """the discount factor gamma"""
     gae_lambda: float = 0.95
@@ -99,7 +101,7 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
 
     # Curriculum arguments (paper "Curriculum Critic" and baseline "Reparam-R Curriculum", tables 3-4)
     bound_rule: Optional[Literal["paper", "normalized"]] = None
-    """the bound step (default: walker normalized, as Reparam's there; carracing paper): normalized (in each
+    """the bound step (default: normalized, as Reparam's on both envs): normalized (in each
     parameter's [0, 1] coordinates, scaled by the gradient's running RMS: docs/design.md) or paper (in raw units)"""
     curriculum_lr: Optional[float] = None
     """the curriculum ("critic") learning rate lr (default: paper 2e-4; normalized 0.01, a fraction of the range)"""

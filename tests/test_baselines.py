@@ -72,18 +72,18 @@ def test_args_take_the_envs_defaults(bl, name, env):
     m = bl[name]
     args = m.Args(env=env)
     assert args.env == env and args.env_id == envs.ENV_IDS[env]
-    lr = {"carracing": 6e-4 if name == "vanilla" else 5e-4, "walker": 3e-4}[env]
-    assert (args.learning_rate, args.async_envs, args.torch_threads) == (
-        lr,
+    # CarRacing: the stable PPO (lr 1e-4 annealed) for every method; the walker: the paper's (3e-4, constant)
+    assert (args.learning_rate, args.anneal_lr, args.async_envs, args.torch_threads) == (
+        {"carracing": 1e-4, "walker": 3e-4}[env],
+        env == "carracing",
         env == "carracing",
         2 if env == "carracing" else 1,
     )
     if name in ("frontier", "reverse"):
         sp = envs.param_space(env)
-        # the bound rule of the env's Reparam script: the walker's normalized (one lr, ratios 1), CarRacing's the paper's
-        assert args.bound_rule == {"carracing": "paper", "walker": "normalized"}[env]
-        assert args.curriculum_lr == {"carracing": 2e-4, "walker": 0.01}[env]
-        assert args.curriculum_lr_ratio == {"carracing": (1.0, 8.0), "walker": (1.0, 1.0, 1.0)}[env]
+        # the bound rule of the env's Reparam script, normalized on both (one lr, ratios 1)
+        assert args.bound_rule == "normalized"
+        assert args.curriculum_lr == 0.01 and args.curriculum_lr_ratio == (1.0,) * sp.dim
         paper = m.Args(env=env, bound_rule="paper")
         assert paper.curriculum_lr == 2e-4
         assert paper.curriculum_lr_ratio == {"carracing": (1.0, 8.0), "walker": (2.0, 4.0, 1.0)}[env]
@@ -100,6 +100,7 @@ def test_args_take_the_envs_defaults(bl, name, env):
         envs.check_args(norm, m.curriculum_checks)
     assert m.Args(env=env, learning_rate=1e-3, async_envs=False).learning_rate == 1e-3
     assert m.Args(env=env, async_envs=False).async_envs is False
+    assert m.Args(env=env, anneal_lr=env != "carracing").anneal_lr is (env != "carracing")
     assert m.method_name(args) == METHODS[name]
     with pytest.raises(envs.UsageError, match="--env must be one of"):
         m.Args(env="mars")  # Args built in Python: tyro would reject it on the command line
@@ -315,6 +316,15 @@ def test_curriculum_state_round_trip(bl, agents, name, env, tmp_path):
     np.testing.assert_array_equal(other.sample(5), cur.sample(5))
 
 
+@pytest.mark.parametrize("name", METHODS)
+def test_anneal_lr_is_a_flag_with_the_envs_default(bl, name, monkeypatch):
+    monkeypatch.setitem(sys.modules, bl[name].__name__, bl[name])
+    cli = lambda *argv: tyro.cli(bl[name].Args, args=list(argv))  # noqa: E731
+    assert cli("--env", "carracing").anneal_lr is True and cli("--env", "walker").anneal_lr is False
+    assert cli("--env", "carracing", "--no-anneal-lr").anneal_lr is False  # the paper's constant rate
+    assert cli("--env", "walker", "--anneal-lr").anneal_lr is True
+
+
 # -- bad input ------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", METHODS)
 def test_env_is_required_and_checked(bl, name, capsys, monkeypatch):
@@ -401,7 +411,7 @@ def test_smoke(bl, tmp_path, name, env):
     results = check_run(tmp_path / "run", env, METHODS[name], [1000, 2000], 2)
     args, sp = results["args"], envs.param_space(env)
     assert args["env"] == env and args["env_id"] == envs.ENV_IDS[env]
-    assert args["learning_rate"] == (6e-4 if (name, env) == ("vanilla", "carracing") else 5e-4 if env == "carracing" else 3e-4)
+    assert (args["learning_rate"], args["anneal_lr"]) == {"carracing": (1e-4, True), "walker": (3e-4, False)}[env]
     steps = [s for s, _ in results["curriculum_curve"]]
     side = "lower" if name == "reverse" else "upper"
     bounds = np.array([[summary[f"{side}_{n}"] for n in sp.names] for _, summary in results["curriculum_curve"]])

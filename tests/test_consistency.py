@@ -45,7 +45,7 @@ REPARAM = {"walker": REFERENCE, "carracing": ROOT / "reparam_ppo_carracing.py"} 
 AGENTS = {"MLPAgent": "walker", "CNNAgent": "carracing"}  # a baseline's agent class -> the env whose Agent it copies
 # Args fields with the same annotation, default and docstring in every script
 SHARED_FIELDS = (
-    *("exp_name", "seed", "total_timesteps", "num_envs", "num_steps", "anneal_lr", "gamma", "gae_lambda"),
+    *("exp_name", "seed", "total_timesteps", "num_envs", "num_steps", "gamma", "gae_lambda"),
     *("num_minibatches", "update_epochs", "norm_adv", "clip_coef", "clip_vloss", "ent_coef", "vf_coef"),
     *("max_grad_norm", "target_kl", "batch_size", "num_iterations"),
 )  # and the fields of envs.RunArgs (the run directory, resuming, the evaluation protocol), which every Args inherits
@@ -54,9 +54,10 @@ SAME_DEFAULT_FIELDS = ("max_episode_steps",)  # same annotation and default; the
 # Args fields whose default depends on the env: a Reparam script's default, a baseline's ENV_DEFAULTS[env] (and None
 # in its Args); curriculum_lr_ratio only where a baseline's ENV_DEFAULTS has one (frontier, reverse), and where the
 # Reparam script's default is None, its RULE_DEFAULTS["paper"] (the paper's bound rule)
-ENV_FIELDS = ("env_id", "learning_rate", "async_envs", "torch_threads")
+ENV_FIELDS = ("env_id", "learning_rate", "anneal_lr", "async_envs", "torch_threads")
 OPTIONAL_ENV_FIELDS = ("curriculum_lr_ratio",)
-DELIBERATE = {("vanilla.py", "carracing", "learning_rate"): 6e-4}  # pinned, not the Reparam default (README: vanilla.py)
+# None, filled by the env: Optional[T], or for a flag Annotated[Optional[bool], tyro.conf.DisallowNone] (--x / --no-x)
+OPTIONAL = re.compile(r"Optional\[.+\]|Annotated\[Optional\[bool\], tyro\.conf\.DisallowNone\]")
 
 
 class Field(NamedTuple):
@@ -121,9 +122,14 @@ def env_defaults(path: Path) -> dict[str, dict[str, ast.expr]]:
     assert len(found) == 1 and isinstance(found[0], ast.Dict), f"{path.name} needs one module-level ENV_DEFAULTS = {{...}}"
     out = {}
     for env, entries in zip(found[0].keys, found[0].values):
-        assert isinstance(env, ast.Constant) and isinstance(entries, ast.Dict), (
-            f"{path.name}: ENV_DEFAULTS must be a dict of dicts"
+        is_call = isinstance(entries, ast.Call) and ast.unparse(entries.func) == "dict" and not entries.args
+        assert isinstance(env, ast.Constant) and (isinstance(entries, ast.Dict) or is_call), (
+            f"{path.name}: ENV_DEFAULTS must be a dict of dicts ({{...}} or dict(field=...))"
         )
+        if is_call:
+            assert all(k.arg for k in entries.keywords), f"{path.name}: ENV_DEFAULTS[{env.value!r}] has a **"
+            out[env.value] = {k.arg: k.value for k in entries.keywords}
+            continue
         assert all(isinstance(k, ast.Constant) for k in entries.keys), f"{path.name}: ENV_DEFAULTS[{env.value!r}] keys"
         out[env.value] = {k.value: v for k, v in zip(entries.keys, entries.values)}
     return out
@@ -257,8 +263,6 @@ def test_reference_has_the_shared_fields():
     assert not missing, f"Args of {REFERENCE.name} has no {missing}: remove them from this test's field lists"
     undocumented = [f for f in SHARED_FIELDS if not fields[f].doc]
     assert not undocumented, f"Args fields of {REFERENCE.name} without a docstring: {undocumented}"
-    unknown = [key for key in DELIBERATE if key[0] not in {s.name for s in BASELINES}]
-    assert not unknown, f"DELIBERATE pins defaults of scripts that do not exist: {unknown}"
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)
@@ -285,7 +289,7 @@ def test_env_defaults_are_the_reparam_scripts_defaults(script):
     for name in sorted({k for entries in defaults.values() for k in entries}):
         if name not in fields:
             problems.append(f"ENV_DEFAULTS sets {name}, which is no Args field")
-        elif fields[name].default != "None" or not fields[name].annotation.startswith("Optional["):
+        elif fields[name].default != "None" or not OPTIONAL.fullmatch(fields[name].annotation):
             problems.append(f"Args.{name} is {fields[name].annotation} = {fields[name].default}: must be Optional[...] = None")
     for env, reparam in REPARAM.items():
         reparam_fields = args_fields(reparam)
@@ -297,13 +301,11 @@ def test_env_defaults_are_the_reparam_scripts_defaults(script):
                 )
                 continue
             value = literal_text(entries[name])
-            pinned = DELIBERATE.get((script.name, env, name))
-            expected = repr(pinned) if pinned is not None else reparam_fields[name].default
+            expected = reparam_fields[name].default
             if expected == "None" and name in OPTIONAL_ENV_FIELDS:
                 expected = paper_rule_defaults(reparam).get(name, expected)
-            source = "pinned in this test" if pinned is not None else f"{reparam.name}'s Args default"
             if value != expected:
-                problems.append(f"ENV_DEFAULTS[{env!r}][{name!r}] = {value}, but {expected} ({source})")
+                problems.append(f"ENV_DEFAULTS[{env!r}][{name!r}] = {value}, but {expected} ({reparam.name}'s Args default)")
     if problems:
         pytest.fail(f"baselines/{script.name}:\n  " + "\n  ".join(problems))
 

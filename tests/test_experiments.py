@@ -773,10 +773,10 @@ def test_the_committed_walker_agent_plays_as_the_readme_says(capsys, agent):
 
 
 def test_the_committed_carracing_agent_drives(capsys):
-    """results/pretrained/carracing_reparam-m_seed3.pt still loads into today's agent and drives along the easiest
+    """results/pretrained/carracing_reparam-m_normalized_seed3.pt still loads into today's agent and drives along the easiest
     track (300 steps: the README's 1000-step episodes take too long for a test)."""
     play = load_script(ROOT / "experiments" / "play.py")
-    agent = str(ROOT / "results/pretrained/carracing_reparam-m_seed3.pt")
+    agent = str(ROOT / "results/pretrained/carracing_reparam-m_normalized_seed3.pt")
     assert play.main([agent, "--params", "0.31", "0.05", "--max-episode-steps", "300"]) == 0
     line = capsys.readouterr().out.splitlines()[1]  # "seed 0: return 17.0 in 300 steps (tiles_visited 15, ..." here
     ret, tiles = float(line.split()[3]), int(line.split("tiles_visited ")[1].split(",")[0])
@@ -837,7 +837,7 @@ def test_update_probe_moves_the_policy_only_through_what_each_term_reaches(tiny_
 def test_update_probe_value_term_moves_a_policy_that_shares_the_cnn():
     import torch
 
-    probe, agent, args, batch = probe_setup(ROOT / "results/pretrained/carracing_reparam-m_seed3.pt", 32)
+    probe, agent, args, batch = probe_setup(ROOT / "results/pretrained/carracing_reparam-m_normalized_seed3.pt", 32)
     g_pg, g_v, n_shared = probe.shared_grad_norms(agent, batch, torch.arange(8), args)
     assert n_shared == 12 and g_pg > 0 and g_v > 0  # weights and biases of the CNN's 4 layers and the psi MLP's 2
     new = probe.update(agent, None, batch, args, "value", 1e-4, 1, 0, lambda epoch, new: None)

@@ -62,16 +62,16 @@ def test_value_gradient_in_psi_is_finite_and_nonzero(rc):
     assert torch.isfinite(g).all() and (g.abs() > 0).all()
 
 
-def test_curriculum_defaults_are_the_papers(rc):
-    args = rc.Args()
-    assert args.learning_rate == 5e-4 and args.curriculum_lr == 2e-4 and args.curriculum_lr_ratio == (1.0, 8.0)
-    norm = rc.Args(bound_rule="normalized")
-    assert norm.curriculum_lr == 0.01 and norm.curriculum_lr_ratio == (1.0, 1.0)
+def test_defaults_are_the_stable_ppo_and_the_normalized_rule(rc):
+    args = rc.Args()  # lr 1e-4 annealed and the normalized rule (lr 0.01 of each range, ratios 1:1)
+    assert (args.learning_rate, args.anneal_lr, args.bound_rule) == (1e-4, True, "normalized")
+    assert args.curriculum_lr == 0.01 and args.curriculum_lr_ratio == (1.0, 1.0)
+    paper = rc.Args(learning_rate=5e-4, anneal_lr=False, bound_rule="paper")  # the paper's settings (table 3)
+    assert paper.curriculum_lr == 2e-4 and paper.curriculum_lr_ratio == (1.0, 8.0)
     assert args.n_critic_samples == 200 and args.num_envs * args.num_steps == 1000
     assert args.async_envs is True and args.torch_threads == 2  # the smoke runs use 1 thread, sync envs but in Reparam-M
-    cur = rc.Curriculum(args)
-    np.testing.assert_array_equal(cur.psi_t, [0.32, 0.051])
-    np.testing.assert_allclose(cur.lr, [2e-4, 16e-4])
+    np.testing.assert_array_equal(rc.Curriculum(args).psi_t, [0.32, 0.051])
+    np.testing.assert_allclose(rc.Curriculum(paper).lr, [2e-4, 16e-4])
 
 
 @pytest.mark.parametrize(
