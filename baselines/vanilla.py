@@ -43,7 +43,7 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     total_timesteps: Optional[int] = None
     """total timesteps of the experiments (default 1M; a resumed run keeps its own unless this is given)"""
     learning_rate: Optional[float] = None
-    """the learning rate of the optimizer (default: carracing 1e-4, walker 3e-4; the paper's carracing 5e-4: docs/design.md)"""
+    """the learning rate of the optimizer (default: carracing 1e-4, walker 3e-4; the paper's carracing 6e-4: docs/design.md)"""
     num_envs: int = 4
     """the number of parallel game environments"""
     num_steps: int = 250

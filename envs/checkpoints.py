@@ -28,8 +28,8 @@ def load_checkpoint(path) -> dict:
 RETIRED_OPTIONS = {"policy": "gaussian", "norm_reward": False}
 RETIRED_AFTER = "ca36158"
 # options added since, each with the behaviour a run had before the option existed: a checkpoint saved without one
-# resumes with that value, not with today's default (the walker's bound rule became normalized after runs had
-# trained under the paper's)
+# resumes with that value, not with today's default (the bound rule became normalized, on the walker and then on
+# CarRacing, after runs had trained under the paper's)
 ADDED_OPTIONS = {"bound_rule": "paper", "beta_pull": False}
 
 

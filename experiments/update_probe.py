@@ -145,7 +145,7 @@ def parse_args(argv):
     parser.add_argument("--steps", type=int, default=None, help="rollout length (default: the run's batch size)")
     parser.add_argument("--seed", type=int, default=0, help="first episode's seed; also torch's and the minibatch order's")
     parser.add_argument("--terms", nargs="+", default=list(TERMS), help=f"loss terms to apply alone: {', '.join(TERMS)}")
-    parser.add_argument("--lr", type=float, nargs="+", default=None, help="learning rates (default: the run's)")
+    parser.add_argument("--lr", type=float, nargs="+", default=None, help="learning rates (default: the run's initial one)")
     parser.add_argument("--epochs", type=int, default=None, help="epochs of the update (default: the run's)")
     parser.add_argument(
         "--clip-vloss", choices=("run", "on", "off"), default="run", help="the value loss's clipping (default: the run's)"
