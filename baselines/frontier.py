@@ -22,7 +22,6 @@ import envs  # noqa: E402
 ENV_DEFAULTS = {
     "carracing": {
         "env_id": "CarRacingObstacles-v0",
-        "bound_rule": "normalized",  # as reparam_ppo_carracing.py: one rule for every method a grid runs
         "learning_rate": 1e-4,
         "anneal_lr": True,
         "async_envs": True,
@@ -34,7 +33,6 @@ ENV_DEFAULTS = {
     },
     "walker": {
         "env_id": "BipedalWalkerTerrain-v0",
-        "bound_rule": "normalized",  # as reparam_ppo_walker.py: one rule for every method a walker grid runs
         "learning_rate": 3e-4,
         "anneal_lr": False,
         "async_envs": False,
@@ -102,8 +100,8 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """if toggled, the Nature CNN runs in bfloat16 (autocast; weights and optimizer state stay fp32; docs/performance.md)"""
 
     # Curriculum arguments (paper "Curriculum Critic" and baseline "Frontier Curriculum", tables 3-4)
-    bound_rule: Optional[Literal["paper", "normalized"]] = None
-    """the bound step (default: normalized, as Reparam's on both envs): normalized (in each
+    bound_rule: Literal["paper", "normalized"] = "normalized"
+    """the bound step, as Reparam's on both envs: normalized (the default; in each
     parameter's [0, 1] coordinates, scaled by the gradient's running RMS: docs/design.md) or paper (in raw units)"""
     curriculum_lr: Optional[float] = None
     """the curriculum ("critic") learning rate lr (default: paper 2e-4; normalized 0.01, a fraction of the range)"""
@@ -132,8 +130,6 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     def __post_init__(self):  # the defaults that depend on --env: every field left at None takes its env's value
         if self.env not in ENV_DEFAULTS:  # tyro rejects it on the command line; this is for Args built in Python
             raise envs.UsageError(f"--env must be one of {sorted(ENV_DEFAULTS)}, got {self.env!r}")
-        if self.bound_rule is None:
-            self.bound_rule = ENV_DEFAULTS[self.env]["bound_rule"]
         if self.bound_rule not in RULE_DEFAULTS:
             raise envs.UsageError(f"--bound-rule must be one of {sorted(RULE_DEFAULTS)}, got {self.bound_rule!r}")
         if self.bound_rule == "normalized" and self.curriculum_lr_ratio is None:
