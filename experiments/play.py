@@ -6,10 +6,15 @@
     python experiments/play.py runs/<run>/best.pt --strip docs/agent.png           # a still strip of 6 frames
     python experiments/play.py runs/<run>/best.pt --render human                   # a window (needs a display)
     python experiments/play.py runs/<run>/last.pt --actions                        # where the policy's actions lie
+    python experiments/play.py runs/<run>/last.pt --eval-set --sampled             # E_eval's pairs, the training policy
 
 The checkpoint (``best.pt`` or ``last.pt``) holds the arguments of the run that wrote it; they say which script
 built the agent (``exp_name``), for which env and with which settings. Each episode's return and the env's
-metrics are printed, one line per episode.
+metrics are printed, one line per episode. The policy is the deterministic one the protocol evaluates (the mean
+action); ``--sampled`` runs the training policy instead (a sample of the Gaussian, seeded by ``--seed``), so that a
+policy whose mean left the box can be told from one that lost what it learned. ``--eval-set`` runs E_eval's pairs,
+one episode at a time: the trainer runs them 4 side by side, and floats summed in another order can take a car
+elsewhere, so its returns need not be the run's E_eval.
 """
 
 from __future__ import annotations
@@ -74,15 +79,16 @@ def load_run(path: str):
 
 
 class ActionLog:
-    """An agent whose deterministic actions are kept, as the policy gives them (before the env's clip to the box)."""
+    """An agent whose mean actions are kept, as the policy gives them (before the env's clip to the box); with
+    ``sampled`` it acts with a sample of its training policy instead of the mean."""
 
-    def __init__(self, agent):
-        self.agent, self.actions = agent, []
+    def __init__(self, agent, sampled: bool = False):
+        self.agent, self.sampled, self.actions = agent, sampled, []
 
     def act(self, x, psi):
         action = self.agent.act(x, psi)
         self.actions.append(action.detach().cpu().numpy().copy())
-        return action
+        return self.agent.get_action_and_value(x, psi)[0] if self.sampled else action
 
 
 def describe_actions(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> str:
@@ -123,14 +129,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", help="best.pt or last.pt of any training script")
     parser.add_argument("--params", type=float, nargs="+", default=None, help="psi (default: the env's default)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed+1, ...)")
+    parser.add_argument("--seed", type=int, default=0, help="first episode's seed (then +1, ...); --sampled's noise")
     parser.add_argument("--episodes", type=int, default=1, help="number of episodes")
     parser.add_argument("--gif", default=None, help="write the first episode as an animated GIF here")
     parser.add_argument("--strip", default=None, help="write frames of the first episode side by side as a PNG here")
     parser.add_argument("--strip-frames", type=int, default=6, help="frames in the --strip PNG (default 6)")
     parser.add_argument("--render", choices=["none", "human"], default="none", help="human: show a window")
     parser.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
-    parser.add_argument("--actions", action="store_true", help="also print the actions' mean, range and share outside the box")
+    parser.add_argument("--actions", action="store_true", help="also print the mean actions' range and share outside the box")
+    parser.add_argument("--sampled", action="store_true", help="act with a sample of the training policy, not its mean")
+    parser.add_argument("--eval-set", action="store_true", help="run E_eval's pairs (psi, seed), not --params")
     cli = parser.parse_args(argv)
     if cli.render != "human":
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # off-screen rendering for the GIF, no display needed
@@ -141,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
             raise envs.UsageError(f"--strip-frames must be >= 1, got {cli.strip_frames}")
         if cli.max_episode_steps is not None and cli.max_episode_steps < 1:
             raise envs.UsageError(f"--max-episode-steps must be >= 1, got {cli.max_episode_steps}")
+        if cli.eval_set and (cli.params is not None or cli.episodes != 1 or cli.seed != 0 and not cli.sampled):
+            raise envs.UsageError("--eval-set runs E_eval's own psi and seeds: drop --params, --episodes and --seed")
         if cli.render == "human" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             raise envs.UsageError("--render human needs a display (DISPLAY is not set); use --gif PATH instead")
         agent, name = load_agent(cli.checkpoint)
@@ -149,24 +159,31 @@ def main(argv: list[str] | None = None) -> int:
             psi = space.default if cli.params is None else space.validate(cli.params, what="--params")
         except ValueError as e:
             raise envs.UsageError(str(e)) from None
-        pairs = [(psi, cli.seed + k) for k in range(cli.episodes)]
-        logged = ActionLog(agent)
+        pairs = envs.eval_set(name) if cli.eval_set else [(psi, cli.seed + k) for k in range(cli.episodes)]
+        if cli.sampled:
+            import torch  # lazily, as the environments do not need it
+
+            torch.manual_seed(cli.seed)
+        logged = ActionLog(agent, cli.sampled)
         if cli.render == "human":
             show = {"render_mode": "human", "max_steps": cli.max_episode_steps}
             records = [envs.protocol.play_episode(logged, name, pair, **show)[0] for pair in pairs]
         else:
             records = envs.evaluate_agent(logged, name, pairs, num_envs=1, asynchronous=False, max_steps=cli.max_episode_steps)
+        shown = ActionLog(agent, cli.sampled)  # for the pictures: their actions stay out of --actions' log
         if cli.gif:
-            envs.record_gif(agent, name, pairs[0], cli.gif, max_steps=cli.max_episode_steps)
+            envs.record_gif(shown, name, pairs[0], cli.gif, max_steps=cli.max_episode_steps)
         if cli.strip:
-            _, strip_steps = write_strip(agent, name, pairs[0], cli.strip, cli.strip_frames, cli.max_episode_steps)
+            _, strip_steps = write_strip(shown, name, pairs[0], cli.strip, cli.strip_frames, cli.max_episode_steps)
     except envs.UsageError as e:
         print(f"play.py: error: {e}", file=sys.stderr)
         return 2
-    print(f"{name}, psi = ({', '.join(f'{n}={v:g}' for n, v in zip(space.names, psi))})")
+    psi_of = lambda v: f"psi = ({', '.join(f'{n}={x:g}' for n, x in zip(space.names, v))})"  # noqa: E731
+    print(f"{name}, {'E_eval' if cli.eval_set else psi_of(psi)}" + (", the sampled training policy" if cli.sampled else ""))
     for r in records:
         metrics = ", ".join(f"{k} {r[k]:.3g}" if isinstance(r[k], float) else f"{k} {r[k]}" for k in METRICS[name] if k in r)
-        print(f"seed {r['seed']}: return {r['return']:.1f} in {r['length']} steps ({metrics})")
+        where = f"{psi_of(r['params'])}, " if cli.eval_set else ""
+        print(f"{where}seed {r['seed']}: return {r['return']:.1f} in {r['length']} steps ({metrics})")
     if len(records) > 1:
         returns = np.array([r["return"] for r in records])
         print(f"mean return {returns.mean():.1f} +- {returns.std():.1f} over {len(records)} episodes")

@@ -762,6 +762,26 @@ def test_play_prints_every_episode_and_writes_a_gif(tiny_checkpoint, tmp_path, c
     assert line.endswith("mean (0.62, -0.50), min (0.00, -3.00), max (1.50, 0.50), outside the box (0.25, 0.25)")
 
 
+def test_play_sampled_and_eval_set(tiny_checkpoint, capsys):
+    """--sampled acts with the training policy, reproducibly per --seed; --eval-set plays E_eval's own pairs."""
+    play = load_script(ROOT / "experiments" / "play.py")
+    argv = [str(tiny_checkpoint), "--params", "2.9", "0.2", "0.01", "--episodes", "2", "--max-episode-steps", "60"]
+    outputs = {}
+    for extra in ([], ["--sampled"], ["--sampled"], ["--sampled", "--seed", "1"]):
+        assert play.main([*argv, *extra, "--actions"]) == 0
+        outputs.setdefault(" ".join(extra), []).append(capsys.readouterr().out)
+    mean, (sampled, again), other = outputs[""][0], outputs["--sampled"], outputs["--sampled --seed 1"][0]
+    assert sampled.splitlines()[0] == "walker, psi = (f=2.9, rho=0.2, s=0.01), the sampled training policy"
+    assert sampled == again  # the same noise for the same --seed
+    assert sampled.splitlines()[1:] != mean.splitlines()[1:] and sampled.splitlines()[1:] != other.splitlines()[1:]
+    assert play.main([str(tiny_checkpoint), "--eval-set", "--max-episode-steps", "5"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    pairs = envs.eval_set("walker")
+    assert out[0] == "walker, E_eval" and len(out) == 1 + len(pairs) + 1 and out[-1].startswith("mean return ")
+    for line, (psi, seed) in zip(out[1:], pairs):
+        assert line.startswith(f"psi = (f={psi[0]:g}, rho={psi[1]:g}, s={psi[2]:g}), seed {seed}: return "), line
+
+
 @pytest.mark.parametrize("agent", ["walker_reparam_seed0.pt", "walker_reparam_normalized_seed2.pt"])
 def test_the_committed_walker_agent_plays_as_the_readme_says(capsys, agent):
     """results/pretrained/walker_reparam_*.pt still load into today's agent and walk the easiest course."""
@@ -801,6 +821,8 @@ def test_play_bad_input_is_one_clear_line(tiny_checkpoint, tmp_path, capsys):
         ([str(tiny_checkpoint), "--params", "2.5"], "must have length 3"),
         ([str(tiny_checkpoint), "--episodes", "0"], "--episodes must be >= 1"),
         ([str(tiny_checkpoint), "--max-episode-steps", "0"], "--max-episode-steps must be >= 1"),
+        ([str(tiny_checkpoint), "--eval-set", "--params", "2.5", "0", "0"], "--eval-set runs E_eval's own psi and seeds"),
+        ([str(tiny_checkpoint), "--eval-set", "--seed", "3"], "drop --params, --episodes and --seed"),
     ):
         assert play.main(argv) == 2
         err = capsys.readouterr().err
