@@ -72,6 +72,8 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """coefficient of the entropy"""
     vf_coef: float = 0.5
     """coefficient of the value function"""
+    box_coef: float = 0.0
+    """coefficient of a penalty on the policy mean's squared distance beyond the action box (0: the paper's PPO)"""
     max_grad_norm: float = 0.5
     """the maximum norm for the gradient clipping"""
     target_kl: Optional[float] = None
@@ -140,6 +142,8 @@ class MLPAgent(nn.Module):
             layer_init(nn.Linear(64, act_dim), std=0.01),
         )
         self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+        for k in ("low", "high"):  # the action box, for box_excess (not in the state_dict: not learned)
+            self.register_buffer(f"act_{k}", torch.as_tensor(getattr(action_space, k)), persistent=False)
 
     def get_value(self, x, psi):
         return self.critic(torch.cat([x, psi], 1))
@@ -151,7 +155,9 @@ class MLPAgent(nn.Module):
         probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
         if action is None:
             action = probs.sample()
-        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(h)
+        # the mean's squared distance beyond the box: the env step clips samples there, so no return holds it back
+        box_excess = ((action_mean - action_mean.clamp(self.act_low, self.act_high)) ** 2).sum(1)
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(h), box_excess
 
     def act(self, x, psi):
         """The deterministic policy (mean action) used in evaluation."""
@@ -185,6 +191,8 @@ class CNNAgent(nn.Module):
         self.actor_mean = layer_init(nn.Linear(512 + 64, act_dim), std=0.01)
         self.critic = layer_init(nn.Linear(512 + 64, 1), std=1.0)
         self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+        for k in ("low", "high"):  # the action box, for box_excess (not in the state_dict: not learned)
+            self.register_buffer(f"act_{k}", torch.as_tensor(getattr(action_space, k)), persistent=False)
 
     def features(self, x, psi):
         """x: uint8 images (N, 96, 96, 3), scaled to [0, 1] here so that the buffer stays uint8. With bf16 the CNN
@@ -203,7 +211,9 @@ class CNNAgent(nn.Module):
         probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
         if action is None:
             action = probs.sample()
-        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(h)
+        # the mean's squared distance beyond the box: the env step clips samples there, so no return holds it back
+        box_excess = ((action_mean - action_mean.clamp(self.act_low, self.act_high)) ** 2).sum(1)
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(h), box_excess
 
     def act(self, x, psi):
         """The deterministic policy (mean action) used in evaluation."""
@@ -312,7 +322,8 @@ def ppo_update(agent, optimizer, batch, args):
     for epoch in range(args.update_epochs):
         b_inds = torch.randperm(args.batch_size, device=b_x.device)
         for mb_inds in torch.tensor_split(b_inds, args.num_minibatches):  # 1000 / 16: minibatches of 63 and 62
-            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_x[mb_inds], b_psi[mb_inds], b_actions[mb_inds])
+            mb = (b_x[mb_inds], b_psi[mb_inds], b_actions[mb_inds])
+            _, newlogprob, entropy, newvalue, box_excess = agent.get_action_and_value(*mb)
             logratio = newlogprob - b_logprobs[mb_inds]
             ratio = logratio.exp()
 
@@ -343,6 +354,9 @@ def ppo_update(agent, optimizer, batch, args):
 
             entropy_loss = entropy.mean()
             loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+            box_loss = box_excess.mean()
+            if args.box_coef > 0:  # off: the paper's loss, bit for bit
+                loss = loss + args.box_coef * box_loss
 
             optimizer.zero_grad()
             loss.backward()
@@ -359,6 +373,7 @@ def ppo_update(agent, optimizer, batch, args):
     explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
     losses = {"value_loss": v_loss.item(), "policy_loss": pg_loss.item(), "entropy": entropy_loss.item()}
     losses.update(approx_kl=approx_kl.item(), old_approx_kl=old_approx_kl.item(), clipfrac=np.mean(clipfracs))
+    losses.update(box_excess=box_loss.item(), outside_box=(box_excess > 0).float().mean().item())
     return {**losses, "explained_variance": explained_var}
 
 
@@ -447,7 +462,7 @@ def main(args):
             # ALGO LOGIC: action logic
             timer.lap()
             with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(obs_x[step], obs_psi[step])
+                action, logprob, _, value, _ = agent.get_action_and_value(obs_x[step], obs_psi[step])
                 values[step] = value.flatten()
             actions[step] = action
             logprobs[step] = logprob

@@ -67,7 +67,7 @@ def check_args(args, curriculum_checks: Callable[[Any, int], Iterable[tuple[str,
     positive += ["eval_freq", "eval_episodes", "test_episodes", "eval_envs", "checkpoint_freq", "torch_threads"]
     checks = [(f"--{n} must be > 0", getattr(args, n) > 0, getattr(args, n)) for n in positive]
     checks += [(f"--{n} must be in (0, 1]", 0 < getattr(args, n) <= 1, getattr(args, n)) for n in ["gamma", "gae_lambda"]]
-    checks += [(f"--{n} must be >= 0", getattr(args, n) >= 0, getattr(args, n)) for n in ["ent_coef", "vf_coef"]]
+    checks += [(f"--{n} must be >= 0", getattr(args, n) >= 0, getattr(args, n)) for n in ["ent_coef", "vf_coef", "box_coef"]]
     limit, total = args.max_episode_steps, args.total_timesteps
     checks += [
         ("--total-timesteps must be > 0", total is None or total > 0, total),  # None: 1M, or a resumed run's own
@@ -294,8 +294,8 @@ def evaluate_during_training(agent, name: str, pairs, *, step: int, progress: di
 def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, writer, step: int, extra: dict, **kwargs):
     """The final test (paper §5): ``best.pt`` on the first ``args.test_episodes`` pairs of E_test, aggregated and
     written with the run's curves to ``results.json`` (``extra.loss_curve``: ``[step, {value_loss, policy_loss,
-    entropy, approx_kl, old_approx_kl, clipfrac, explained_variance}]`` of the update at each E_eval). ``kwargs``
-    go to :func:`evaluate`. Returns the path of ``results.json``."""
+    entropy, approx_kl, old_approx_kl, clipfrac, box_excess, outside_box, explained_variance}]`` of the update at each
+    E_eval). ``kwargs`` go to :func:`evaluate`. Returns the path of ``results.json``."""
     best = load_checkpoint(os.path.join(run_dir, "best.pt"))
     agent.load_state_dict(best["agent"])
     test_machine = machine(step, kwargs.get("device", "cpu"))  # the test's own CPU: its records are bit-exact there

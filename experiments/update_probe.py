@@ -53,7 +53,7 @@ def rollout(agent, name: str, psi, n_steps: int, seed: int, gamma: float, gae_la
     for _ in range(n_steps):
         x, p = as_batch(obs)
         with torch.no_grad():
-            action, logprob, _, value = agent.get_action_and_value(x, p)
+            action, logprob, _, value, _ = agent.get_action_and_value(x, p)
         xs.append(x[0]), psis.append(p[0]), actions.append(action[0]), logprobs.append(logprob[0]), values.append(value[0, 0])
         dones.append(done)
         obs, reward, terminated, truncated, _ = env.step(
@@ -90,7 +90,7 @@ def policy(agent, batch) -> Normal:
 
 def loss_terms(agent, batch, idx, args):
     """The scripts' clipped surrogate and value error (clipped with the run's --clip-vloss) on the minibatch idx."""
-    _, newlogprob, _, newvalue = agent.get_action_and_value(batch["x"][idx], batch["psi"][idx], batch["actions"][idx])
+    _, newlogprob, _, newvalue, _ = agent.get_action_and_value(batch["x"][idx], batch["psi"][idx], batch["actions"][idx])
     ratio = (newlogprob - batch["logprobs"][idx]).exp()
     adv = batch["advantages"][idx]
     if args.norm_adv:

@@ -47,7 +47,7 @@ AGENTS = {"MLPAgent": "walker", "CNNAgent": "carracing"}  # a baseline's agent c
 SHARED_FIELDS = (
     *("exp_name", "seed", "total_timesteps", "num_envs", "num_steps", "gamma", "gae_lambda"),
     *("num_minibatches", "update_epochs", "norm_adv", "clip_coef", "clip_vloss", "ent_coef", "vf_coef"),
-    *("max_grad_norm", "target_kl", "batch_size", "num_iterations"),
+    *("box_coef", "max_grad_norm", "target_kl", "batch_size", "num_iterations"),
 )  # and the fields of envs.RunArgs (the run directory, resuming, the evaluation protocol), which every Args inherits
 RUN_ARGS = ROOT / "envs" / "training.py"
 SAME_DEFAULT_FIELDS = ("max_episode_steps",)  # same annotation and default; the docstring names the env's time limit

@@ -44,10 +44,10 @@ def test_agent_shapes_and_uint8_input(rc):
     x = torch.as_tensor(np.stack([obs["image"]] * 5))
     psi = torch.as_tensor(np.stack([obs["params"]] * 5))
     assert x.dtype == torch.uint8
-    action, logprob, entropy, value = agent.get_action_and_value(x, psi)
+    action, logprob, entropy, value, _ = agent.get_action_and_value(x, psi)
     assert action.shape == (5, 3) and logprob.shape == (5,) and entropy.shape == (5,) and value.shape == (5, 1)
     assert agent.get_value(x, psi).shape == (5, 1) and agent.act(x, psi).shape == (5, 3)
-    _, logprob2, _, _ = agent.get_action_and_value(x, psi, action)
+    _, logprob2, _, _, _ = agent.get_action_and_value(x, psi, action)
     torch.testing.assert_close(logprob, logprob2)
     conv_out = agent.cnn[:-2](x.permute(0, 3, 1, 2).float() / 255)
     assert conv_out.shape == (5, 64 * 8 * 8)  # the Nature CNN on 96 x 96 images
@@ -182,7 +182,7 @@ def test_bf16_cnn_agrees_with_fp32_on_a_fixed_batch(rc):
     bf16.load_state_dict(fp32.state_dict())
 
     def loss_and_grads(agent):
-        _, logprob, _, value = agent.get_action_and_value(x, psi, actions)
+        _, logprob, _, value, _ = agent.get_action_and_value(x, psi, actions)
         loss = -(logprob * (returns - returns.mean())).mean() + ((value.view(-1) - returns) ** 2).mean()
         loss.backward()
         return loss.item(), [p.grad.flatten() for p in agent.parameters()]

@@ -233,10 +233,38 @@ def test_curriculum_state_round_trip(rp, rule):
 def test_agent_value_is_differentiable_in_psi(rp):
     agent = walker_agent(rp)
     x, psi = torch.randn(8, 24), torch.tensor([[2.5, 0.1, 0.005]] * 8, requires_grad=True)
-    action, logprob, entropy, value = agent.get_action_and_value(x, psi)
+    action, logprob, entropy, value, _ = agent.get_action_and_value(x, psi)
     assert action.shape == (8, 4) and logprob.shape == (8,) and entropy.shape == (8,) and value.shape == (8, 1)
     (g,) = torch.autograd.grad(agent.get_value(x, psi).sum(), psi)
     assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+def test_box_penalty_pulls_the_mean_back_into_the_box(rp):
+    """--box-coef: the squared distance of the mean beyond the action box, 0 inside it; with the coefficient on, the
+    update moves a mean that lies beyond the box towards it, where the paper's loss (coefficient 0) leaves it (zero
+    advantages and returns equal to the values: the other terms have no gradient in the mean)."""
+    agent = walker_agent(rp)
+    x, psi = torch.randn(64, 24), torch.tensor([[2.5, 0.1, 0.005]] * 64)
+    _, _, _, _, inside = agent.get_action_and_value(x, psi)
+    assert torch.all(inside == 0)  # a fresh mean is ~0, inside [-1, 1]
+    with torch.no_grad():
+        agent.actor_mean[-1].bias.copy_(torch.tensor([3.0, -3.0, 0.0, 0.0]))  # two dimensions 2 beyond the box
+    action, logprob, _, value, excess = agent.get_action_and_value(x, psi)
+    np.testing.assert_allclose(excess.detach().numpy(), 8.0, rtol=0.05)  # 2^2 + 2^2
+
+    def outside_after(box_coef):
+        trained = walker_agent(rp)
+        trained.load_state_dict(agent.state_dict())
+        args = rp.Args(box_coef=box_coef, update_epochs=1, num_minibatches=1, batch_size=64, clip_coef=0.2)
+        optimizer = torch.optim.Adam(trained.parameters(), lr=1e-2)
+        zero = torch.zeros(64)
+        batch = (x, psi, action.detach(), logprob.detach(), zero, value.detach().view(-1), value.detach().view(-1))
+        losses = rp.ppo_update(trained, optimizer, batch, args)
+        assert losses["outside_box"] == 1.0 and losses["box_excess"] == pytest.approx(8.0, rel=0.05)
+        return trained.get_action_and_value(x, psi)[4].mean().item()
+
+    assert outside_after(0.0) == pytest.approx(8.0, rel=0.05)
+    assert outside_after(1.0) < 7.5  # one Adam step of lr 1e-2 on the last layer (64 weights and a bias per dimension)
 
 
 # -- end to end -----------------------------------------------------------------------------------------------
@@ -245,7 +273,7 @@ def test_agent_value_is_differentiable_in_psi(rp):
     [
         pytest.param([], "reparam", marks=SHARED),  # the shared smoke run
         (["--beta", "1.0", "--capture-video"], "reparam-m"),
-        (["--bidirectional", "--async-envs"], "reparam-a"),
+        (["--bidirectional", "--async-envs", "--box-coef", "0.5"], "reparam-a"),  # the penalty runs end to end
     ],
 )
 def test_smoke(tmp_path, extra, method, request):
@@ -254,6 +282,7 @@ def test_smoke(tmp_path, extra, method, request):
     run_dir = tmp_path / "run" if extra else request.getfixturevalue("smoke_run")
     results = check_run(run_dir, "walker", method, [1000, 2000], 2)
     assert results["args"]["beta"] == (1.0 if "--beta" in extra else 0.0)
+    assert results["args"]["box_coef"] == (0.5 if "--box-coef" in extra else 0.0)
     gifs = sorted((run_dir / "videos").glob("*.gif"))
     if "--capture-video" in extra:
         from PIL import Image
@@ -275,7 +304,9 @@ def test_same_seed_same_result(tmp_path, smoke_run):
     # the PPO's diagnostics at each E_eval step: the entropy, KL and clip fraction a collapse shows in
     assert [row[0] for row in a["extra"]["loss_curve"]] == [row[0] for row in a["eval_curve"]]
     keys = {"value_loss", "policy_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac", "explained_variance"}
+    keys |= {"box_excess", "outside_box"}  # the policy mean beyond the action box: squared distance, share of rows
     assert all(set(losses) == keys and 0 <= losses["clipfrac"] <= 1 for _, losses in a["extra"]["loss_curve"])
+    assert all(losses["box_excess"] >= 0 and 0 <= losses["outside_box"] <= 1 for _, losses in a["extra"]["loss_curve"])
     assert a["extra"]["loss_curve"][0][1]["entropy"] == pytest.approx(4 * (0.5 + 0.5 * np.log(2 * np.pi)), abs=0.3)
 
 
@@ -383,6 +414,7 @@ def test_phase_timer_adds_to_a_resumed_runs_totals():
         (["--curriculum-lr-ratio", "1", "2"], "--curriculum-lr-ratio needs 3"),
         (["--init-bound", "2.5", "0.5", "0.0"], "rho=0.5 is outside the curriculum range [0, 0.2]"),
         (["--beta", "-1"], "--beta must be >= 0"),
+        (["--box-coef", "-0.1"], "--box-coef must be >= 0, got -0.1"),
         (["--bound-rule", "normalized", "--curriculum-lr", "0"], "--curriculum-lr must be > 0, got 0.0"),
     ],
 )
