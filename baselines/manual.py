@@ -73,7 +73,7 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     vf_coef: float = 0.5
     """coefficient of the value function"""
     box_coef: float = 0.0
-    """coefficient of a penalty on the policy mean's squared distance beyond the action box (0: the paper's PPO)"""
+    """coefficient of a penalty on the policy mean beyond the action box by over 2 stds (0: the paper's PPO)"""
     max_grad_norm: float = 0.5
     """the maximum norm for the gradient clipping"""
     target_kl: Optional[float] = None
@@ -152,11 +152,14 @@ class MLPAgent(nn.Module):
         h = torch.cat([x, psi], 1)
         action_mean = self.actor_mean(h)
         # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
-        probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
+        action_std = self.actor_logstd.expand_as(action_mean).exp()
+        probs = Normal(action_mean, action_std, validate_args=False)
         if action is None:
             action = probs.sample()
-        # the mean's squared distance beyond the box: the env step clips samples there, so no return holds it back
-        box_excess = ((action_mean - action_mean.clamp(self.act_low, self.act_high)) ** 2).sum(1)
+        # how far the mean lies more than 2 stds (held fixed) beyond the box: the env step clips samples to the box, so
+        # no return holds such a mean back, and there nearly every sample is the same edge action
+        beyond = (action_mean - action_mean.clamp(self.act_low, self.act_high)).abs() - 2.0 * action_std.detach()
+        box_excess = (beyond.clamp(min=0) ** 2).sum(1)
         return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(h), box_excess
 
     def act(self, x, psi):
@@ -208,11 +211,14 @@ class CNNAgent(nn.Module):
         h = self.features(x, psi)
         action_mean = self.actor_mean(h)
         # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
-        probs = Normal(action_mean, self.actor_logstd.expand_as(action_mean).exp(), validate_args=False)
+        action_std = self.actor_logstd.expand_as(action_mean).exp()
+        probs = Normal(action_mean, action_std, validate_args=False)
         if action is None:
             action = probs.sample()
-        # the mean's squared distance beyond the box: the env step clips samples there, so no return holds it back
-        box_excess = ((action_mean - action_mean.clamp(self.act_low, self.act_high)) ** 2).sum(1)
+        # how far the mean lies more than 2 stds (held fixed) beyond the box: the env step clips samples to the box, so
+        # no return holds such a mean back, and there nearly every sample is the same edge action
+        beyond = (action_mean - action_mean.clamp(self.act_low, self.act_high)).abs() - 2.0 * action_std.detach()
+        box_excess = (beyond.clamp(min=0) ** 2).sum(1)
         return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(h), box_excess
 
     def act(self, x, psi):
@@ -373,7 +379,7 @@ def ppo_update(agent, optimizer, batch, args):
     explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
     losses = {"value_loss": v_loss.item(), "policy_loss": pg_loss.item(), "entropy": entropy_loss.item()}
     losses.update(approx_kl=approx_kl.item(), old_approx_kl=old_approx_kl.item(), clipfrac=np.mean(clipfracs))
-    losses.update(box_excess=box_loss.item(), outside_box=(box_excess > 0).float().mean().item())
+    losses.update(box_excess=box_loss.item(), beyond_box=(box_excess > 0).float().mean().item())
     return {**losses, "explained_variance": explained_var}
 
 

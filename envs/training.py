@@ -294,7 +294,7 @@ def evaluate_during_training(agent, name: str, pairs, *, step: int, progress: di
 def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, writer, step: int, extra: dict, **kwargs):
     """The final test (paper §5): ``best.pt`` on the first ``args.test_episodes`` pairs of E_test, aggregated and
     written with the run's curves to ``results.json`` (``extra.loss_curve``: ``[step, {value_loss, policy_loss,
-    entropy, approx_kl, old_approx_kl, clipfrac, box_excess, outside_box, explained_variance}]`` of the update at each
+    entropy, approx_kl, old_approx_kl, clipfrac, box_excess, beyond_box, explained_variance}]`` of the update at each
     E_eval). ``kwargs`` go to :func:`evaluate`. Returns the path of ``results.json``."""
     best = load_checkpoint(os.path.join(run_dir, "best.pt"))
     agent.load_state_dict(best["agent"])

@@ -240,17 +240,21 @@ def test_agent_value_is_differentiable_in_psi(rp):
 
 
 def test_box_penalty_pulls_the_mean_back_into_the_box(rp):
-    """--box-coef: the squared distance of the mean beyond the action box, 0 inside it; with the coefficient on, the
-    update moves a mean that lies beyond the box towards it, where the paper's loss (coefficient 0) leaves it (zero
-    advantages and returns equal to the values: the other terms have no gradient in the mean)."""
-    agent = walker_agent(rp)
+    """--box-coef: the squared distance of the mean beyond the action box by more than 2 stds, 0 nearer; with the
+    coefficient on, the update moves such a mean towards the box, where the paper's loss (coefficient 0) leaves it
+    (zero advantages and returns equal to the values: the other terms have no gradient in the mean)."""
+    agent = walker_agent(rp)  # std 1 in every dimension, the box [-1, 1]
     x, psi = torch.randn(64, 24), torch.tensor([[2.5, 0.1, 0.005]] * 64)
-    _, _, _, _, inside = agent.get_action_and_value(x, psi)
-    assert torch.all(inside == 0)  # a fresh mean is ~0, inside [-1, 1]
+    assert torch.all(agent.get_action_and_value(x, psi)[4] == 0)  # a fresh mean is ~0, inside the box
     with torch.no_grad():
-        agent.actor_mean[-1].bias.copy_(torch.tensor([3.0, -3.0, 0.0, 0.0]))  # two dimensions 2 beyond the box
+        agent.actor_mean[-1].bias.copy_(torch.tensor([2.5, -2.5, 0.0, 0.0]))  # 1.5 beyond: within the 2 stds
+    assert torch.all(agent.get_action_and_value(x, psi)[4] == 0)
+    with torch.no_grad():
+        agent.actor_mean[-1].bias.copy_(torch.tensor([5.0, -5.0, 0.0, 0.0]))  # 4 beyond: 2 past the 2 stds
     action, logprob, _, value, excess = agent.get_action_and_value(x, psi)
     np.testing.assert_allclose(excess.detach().numpy(), 8.0, rtol=0.05)  # 2^2 + 2^2
+    (g_std,) = torch.autograd.grad(excess.mean(), agent.actor_logstd, allow_unused=True)
+    assert g_std is None  # the std is held fixed: the penalty cannot be met by widening it
 
     def outside_after(box_coef):
         trained = walker_agent(rp)
@@ -260,7 +264,7 @@ def test_box_penalty_pulls_the_mean_back_into_the_box(rp):
         zero = torch.zeros(64)
         batch = (x, psi, action.detach(), logprob.detach(), zero, value.detach().view(-1), value.detach().view(-1))
         losses = rp.ppo_update(trained, optimizer, batch, args)
-        assert losses["outside_box"] == 1.0 and losses["box_excess"] == pytest.approx(8.0, rel=0.05)
+        assert losses["beyond_box"] == 1.0 and losses["box_excess"] == pytest.approx(8.0, rel=0.05)
         return trained.get_action_and_value(x, psi)[4].mean().item()
 
     assert outside_after(0.0) == pytest.approx(8.0, rel=0.05)
@@ -304,9 +308,9 @@ def test_same_seed_same_result(tmp_path, smoke_run):
     # the PPO's diagnostics at each E_eval step: the entropy, KL and clip fraction a collapse shows in
     assert [row[0] for row in a["extra"]["loss_curve"]] == [row[0] for row in a["eval_curve"]]
     keys = {"value_loss", "policy_loss", "entropy", "approx_kl", "old_approx_kl", "clipfrac", "explained_variance"}
-    keys |= {"box_excess", "outside_box"}  # the policy mean beyond the action box: squared distance, share of rows
+    keys |= {"box_excess", "beyond_box"}  # the policy mean over 2 stds beyond the action box: squared distance, share of rows
     assert all(set(losses) == keys and 0 <= losses["clipfrac"] <= 1 for _, losses in a["extra"]["loss_curve"])
-    assert all(losses["box_excess"] >= 0 and 0 <= losses["outside_box"] <= 1 for _, losses in a["extra"]["loss_curve"])
+    assert all(losses["box_excess"] >= 0 and 0 <= losses["beyond_box"] <= 1 for _, losses in a["extra"]["loss_curve"])
     assert a["extra"]["loss_curve"][0][1]["entropy"] == pytest.approx(4 * (0.5 + 0.5 * np.log(2 * np.pi)), abs=0.3)
 
 
