@@ -6,7 +6,9 @@ under way): the E_eval means, the PPO update's diagnostics and the curriculum's 
 
 Each row is a window of ``--window`` steps (default 100k, ten E_eval at the default --eval-freq): the median of
 the E_eval means in it with their min and max; the median entropy and approx_kl of the updates logged at those
-E_eval steps (``extra.loss_curve``); and each curriculum bound as its window's last update left it (``upper_*``
+E_eval steps (``extra.loss_curve``), and their median ``beyond_box`` where the run logged it (the share of a
+minibatch's rows whose policy mean lies more than 2 stds beyond the action box: a mean that the env's clipping
+no longer holds back); and each curriculum bound as its window's last update left it (``upper_*``
 or ``lower_*``, in the parameter's units and, in brackets, as the fraction u of its range; Vanilla's are its one
 psi, Random's psi_max; SPRL's and ALP-GMM's distributions have no bound to show). The results READMEs
 quote these numbers as "medians per 100k". A collapse shows as entropy or approx_kl leaving its band, a decline
@@ -27,6 +29,8 @@ import numpy as np  # noqa: E402
 from play import ENV_OF_ID  # noqa: E402
 
 import envs  # noqa: E402
+
+LOSS_KEYS = ("entropy", "approx_kl", "beyond_box")  # the update's diagnostics shown, each as its window's median
 
 
 def load_curves(path: str) -> tuple[str, list, list, list]:
@@ -61,7 +65,7 @@ def trace(env_name: str, eval_curve, curriculum_curve, loss_curve, window: int) 
         row = {"steps": (k * window, (k + 1) * window), "n_eval": len(evals)}
         if evals:
             row.update(eval_median=float(np.median(evals)), eval_min=float(min(evals)), eval_max=float(max(evals)))
-        for key in ("entropy", "approx_kl"):
+        for key in LOSS_KEYS:
             values = [float(d[key]) for d in losses if key in d]
             if values:
                 row[key] = float(np.median(values))
@@ -77,7 +81,8 @@ def trace(env_name: str, eval_curve, curriculum_curve, loss_curve, window: int) 
 
 def format_rows(rows: list[dict]) -> str:
     bound_keys = sorted({k for r in rows for k in r if k.startswith(("upper_", "lower_"))})
-    head = ["steps (k)", "E_eval median [min, max]", "entropy", "approx_kl", *bound_keys]
+    loss_keys = [k for k in LOSS_KEYS if k != "beyond_box" or any(k in r for r in rows)]  # older runs lack it
+    head = ["steps (k)", "E_eval median [min, max]", *loss_keys, *bound_keys]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         a, b = r["steps"]
@@ -86,7 +91,7 @@ def format_rows(rows: list[dict]) -> str:
             cells.append(f"{r['eval_median']:.1f} [{r['eval_min']:.1f}, {r['eval_max']:.1f}] (n={r['n_eval']})")
         else:
             cells.append("—")
-        cells += [f"{r[k]:.3g}" if k in r else "—" for k in ("entropy", "approx_kl")]
+        cells += [f"{r[k]:.3g}" if k in r else "—" for k in loss_keys]
         cells += [f"{r[k][0]:.4g} (u {r[k][1]:.2f})" if k in r else "—" for k in bound_keys]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

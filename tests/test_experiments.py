@@ -1090,6 +1090,11 @@ def test_trace_takes_medians_per_window_and_the_bounds_at_each_windows_end():
     (row,) = trace.trace("walker", evals[:3], sprl[:3], losses[:3], window=30_000)
     assert row["eval_median"] == 2.0 and not any(k.startswith(("upper_", "lower_")) for k in row)
     assert trace.format_rows([row]).splitlines()[0] == "| steps (k) | E_eval median [min, max] | entropy | approx_kl |"
+    boxed = [[s, {**d, "beyond_box": s / 1e5}] for s, d in losses]  # a run with --box-coef's diagnostics
+    rows = trace.trace("walker", evals, sprl, boxed, window=30_000)
+    assert [r["beyond_box"] for r in rows] == pytest.approx([0.2, 0.5])
+    lines = trace.format_rows(rows).splitlines()
+    assert lines[0].endswith("| entropy | approx_kl | beyond_box |") and lines[2].endswith("| 0.02 | 0.2 |")
 
 
 def test_trace_reads_a_finished_runs_results_json_and_last_pt_alike(tiny_checkpoint, capsys):
