@@ -3,7 +3,6 @@ import atexit
 import os
 import random
 import sys
-import time
 from dataclasses import dataclass
 from typing import Annotated, Literal, Optional
 
@@ -377,7 +376,7 @@ def main(args):
     obs_key = envs.OBS_KEYS[args.env]  # the observation x ("state" or "image"); psi is obs["params"]
     args.batch_size = int(args.num_envs * args.num_steps)
     args.num_iterations = max(1, args.total_timesteps // args.batch_size)
-    run_dir, writer = envs.open_run(args, method_name(args), resumed=ckpt is not None)  # TensorBoard events in run_dir
+    run = envs.Run(args, method_name(args), ckpt)  # the run directory, TensorBoard, E_eval, last.pt: not the algorithm
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -399,8 +398,6 @@ def main(args):
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: ~20% faster steps
     curriculum = Curriculum(args)
     models = {"agent": agent, "optimizer": optimizer, "curriculum": curriculum, "vec": vec}  # what last.pt holds
-    eval_pairs = envs.eval_set(args.env)[: args.eval_episodes]
-    eval_kwargs = dict(device=device, num_envs=args.eval_envs, asynchronous=args.async_envs, max_steps=args.max_episode_steps)
     act_low, act_high = vec.single_action_space.low, vec.single_action_space.high
 
     # ALGO Logic: Storage setup
@@ -414,27 +411,17 @@ def main(args):
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
 
     # TRY NOT TO MODIFY: start the game (or rebuild it exactly from the checkpoint)
-    global_step, start_iteration, progress = 0, 1, {"eval_curve": [], "curriculum_curve": [], "best": None, "train_time": 0.0}
+    global_step, start_iteration = 0, 1
     vec.set_attr("next_params", list(curriculum.sample(args.num_envs)))  # psi of each env's first episode
     next_obs, _ = vec.reset(seed=args.seed)
     queued = curriculum.sample(args.num_envs)  # psi of each env's next episode (taken at its autoreset)
     vec.set_attr("next_params", list(queued))
     if ckpt is not None:
         next_obs = envs.restore_checkpoint(ckpt, **models, device=device)
-        global_step, start_iteration, progress = ckpt["global_step"], ckpt["iteration"] + 1, ckpt["progress"]
-        queued = np.array(ckpt["queued"])
+        global_step, start_iteration, queued = ckpt["global_step"], ckpt["iteration"] + 1, np.array(ckpt["queued"])
     episode_x0 = [next_obs[obs_key][i].copy() for i in range(args.num_envs)] if ckpt is None else ckpt["episode_x0"]  # SPRL
     next_done = torch.zeros(args.num_envs).to(device)
-    # the phase totals live in progress, so last.pt keeps them and a resumed run goes on adding to them
-    timer = envs.PhaseTimer(["env", "inference", "update", "curriculum", "eval"], progress.setdefault("timers_s", {}))
-    envs.note_machine(progress, global_step, device)  # each process's CPU in results.json; another kind warns
-    start_time, start_step, last_print, train_time_before = time.time(), global_step, 0.0, progress["train_time"]
-    stop_requested = envs.stop_on_signals()  # Ctrl-C or SIGTERM: finish the update, write last.pt, stop
-    run_log = {"progress": progress, "run_dir": run_dir, "writer": writer, "args": args}  # for evaluation and the test
-    if ckpt is not None and ckpt.get("eval_pending"):  # the run stopped before this step's E_eval: run it now
-        timer.lap()
-        envs.evaluate_during_training(agent, args.env, eval_pairs, step=global_step, **run_log, **eval_kwargs)
-        timer.lap("eval")
+    timer = run.start(ckpt, models, device)  # progress (or the checkpoint's), phase timers, stop signals, an owed E_eval
 
     for iteration in range(start_iteration, args.num_iterations + 1):
         # Annealing the rate if instructed to do so.
@@ -468,12 +455,10 @@ def main(args):
                 final_info = infos["final_info"]
                 for i in np.flatnonzero(next_done_np):
                     ep_return, ep_length = float(final_info["episode"]["r"][i]), int(final_info["episode"]["l"][i])
-                    writer.add_scalar("charts/episodic_return", ep_return, global_step)
-                    writer.add_scalar("charts/episodic_length", ep_length, global_step)
+                    run.log_episode(global_step, ep_return, ep_length)
                     discounted = float(final_info["discounted_return"][i])  # SPRL compares it with V
                     curriculum.record_episode(final_info["params"][i], ep_return, discounted, episode_x0[i])
                     episode_x0[i] = next_obs[obs_key][i].copy()
-                    progress["last_return"] = ep_return
                 queued[next_done_np] = curriculum.sample(int(next_done_np.sum()))
                 vec.set_attr("next_params", list(queued))
 
@@ -498,60 +483,23 @@ def main(args):
         try:
             losses = ppo_update(agent, optimizer, (b_x, b_psi, b_actions, b_logprobs, b_advantages, b_returns, b_values), args)
         except FloatingPointError as e:  # the NaN guard: say which checkpoint holds the last good state
-            raise FloatingPointError(f"{e} at step {global_step}; {envs.checkpoint_note(run_dir)}") from None
+            raise run.failed(e, global_step) from None
         timer.lap("update")
 
         # CURRICULUM: move the curriculum with this batch, then give the envs' next episodes the new distribution
         cur_log = curriculum.update(agent, b_x, iteration, args.num_iterations)
         queued = curriculum.sample(args.num_envs)
         vec.set_attr("next_params", list(queued))
-        summary = curriculum.summary()
-        progress["curriculum_curve"].append((global_step, summary))
-        for k, v in {**summary, **cur_log}.items():
-            writer.add_scalar(f"curriculum/{k}", v, global_step)
+        run.log_curriculum(global_step, curriculum.summary(), cur_log)
         timer.lap("curriculum")
 
-        # TRY NOT TO MODIFY: record rewards for plotting purposes
-        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-        for k, v in losses.items():
-            writer.add_scalar(f"losses/{k}", v, global_step)
-        elapsed = time.time() - start_time
-        sps = int((global_step - start_step) / max(elapsed - timer.this_process("eval"), 1e-9))
-        writer.add_scalar("charts/SPS", sps, global_step)
-        timer.log(writer, global_step)
-
-        # evaluation on E_eval (paper §5: every 10k steps; the best mean return's weights are best.pt), then last.pt;
-        # a stop request skips or ends the evaluation (a resumed run does it first), so that a stop takes one update
-        is_last, eval_pending = iteration == args.num_iterations, False
-        if global_step // args.eval_freq > (global_step - args.batch_size) // args.eval_freq or is_last:
-            progress.setdefault("loss_curve", []).append((global_step, losses))  # this update's diagnostics
-            timer.lap()
-            done = envs.evaluate_during_training(
-                agent, args.env, eval_pairs, step=global_step, stop=lambda: bool(stop_requested), **run_log, **eval_kwargs
-            )
-            eval_pending = not done
-            timer.lap("eval")
-        progress["train_time"] = train_time_before + time.time() - start_time
-        if iteration % args.checkpoint_freq == 0 or is_last or stop_requested:
-            loop = {"global_step": global_step, "iteration": iteration, "progress": progress, "queued": queued.tolist()}
-            loop["eval_pending"] = eval_pending  # a stop cut this step's E_eval short: the resumed run does it first
-            loop["episode_x0"] = episode_x0  # SPRL: the first observation of each env's running episode
-            envs.save_checkpoint(os.path.join(run_dir, "last.pt"), args=args, **models, **loop)
-        if stop_requested:  # at the last update too: the final test is then the resumed run's
-            print(f"stopped at step {global_step}; continue with --resume {os.path.join(run_dir, 'last.pt')}", file=sys.stderr)
-            raise SystemExit(128 + stop_requested[0])
-        if time.time() - last_print > 10 or is_last:
-            last_print = time.time()
-            eta = (args.num_iterations - iteration) * elapsed / max(iteration - start_iteration + 1, 1)
-            envs.print_progress(global_step, args.total_timesteps, sps, progress, curriculum.describe(), eta)
+        # TRY NOT TO MODIFY: record for plotting; E_eval (paper §5: every 10k steps, the best mean's weights are
+        # best.pt) and last.pt where due; a stop request ends the run here
+        loop = {"queued": queued.tolist()}  # the rollout's state that a resumed run needs
+        loop["episode_x0"] = episode_x0  # SPRL: the first observation of each env's running episode
+        run.end_iteration(iteration, global_step, losses, optimizer.param_groups[0]["lr"], curriculum, loop)
     vec.close()
-    envs.default_signals()
-
-    # final test of best.pt on E_test (paper §5), results.json
-    extra = {"timers_s": timer.totals}
-    path = envs.final_test(agent, args.env, method=method_name(args), step=global_step, extra=extra, **run_log, **eval_kwargs)
-    writer.close()
-    return path
+    return run.final_test(global_step)  # best.pt on E_test (paper §5), results.json
 
 
 if __name__ == "__main__":

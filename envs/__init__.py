@@ -11,7 +11,8 @@ durable writes; imports nothing else of the project) <- ``params`` <- the enviro
 ``carracing``) and wrappers (``discounted``, ``replay``) <- ``protocol`` (E_eval/E_test, ``evaluate``,
 ``aggregate``) <- ``results`` (``results.json``) and ``checkpoints`` (``last.pt``, ``best.pt``, resume) <-
 ``training`` (run bookkeeping: the run's arguments and their checks, signals, timers, the run directory, a run's
-evaluations and final test, the command line) <- this package, which re-exports what the scripts use.
+evaluations and final test, ``Run`` around the training loop, the command line) <- this package, which re-exports
+what the scripts use.
 """
 
 import gymnasium as gym
@@ -36,17 +37,13 @@ from envs.replay import EpisodeReplay
 from envs.results import ResultsError, git_commit, read_results, write_results
 from envs.training import (
     PhaseTimer,
+    Run,
     RunArgs,
     check_args,
-    default_signals,
     evaluate_during_training,
-    final_test,
     machine,
     note_machine,
-    open_run,
-    print_progress,
     run_script,
-    stop_on_signals,
 )
 from envs.walker import BipedalWalkerTerrain
 
@@ -58,9 +55,8 @@ if "BipedalWalkerTerrain-v0" not in gym.registry:
 __all__ = ["ENV_IDS", "OBS_KEYS", "BipedalWalkerTerrain", "CarRacingObstacles", "ParamSpace", "param_space"]
 __all__ += ["ResultsError", "aggregate", "eval_set", "evaluate", "git_commit", "iqm", "read_results", "test_set"]
 __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agent", "evaluate_during_training"]
-__all__ += ["record_gif", "final_test", "resume_args", "EvaluationStopped"]
+__all__ += ["record_gif", "resume_args", "EvaluationStopped"]
 __all__ += ["current_args", "only_the_test_left", "without_weights"]
 __all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint", "script_agent"]
-__all__ += ["PhaseTimer", "RunArgs", "UsageError", "check_args", "default_signals", "open_run"]
-__all__ += ["print_progress"]
-__all__ += ["leave_signals_to_parent", "machine", "note_machine", "run_script", "stop_on_signals"]
+__all__ += ["PhaseTimer", "Run", "RunArgs", "UsageError", "check_args"]
+__all__ += ["leave_signals_to_parent", "machine", "note_machine", "run_script"]

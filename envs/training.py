@@ -1,7 +1,7 @@
 """Run bookkeeping, what every training script shares and is not the algorithm: the run's arguments (``RunArgs``)
 and their checks, Ctrl-C/SIGTERM handling, phase timers, the machine rows, the run directory and its lock, the
-progress line, a run's evaluations on E_eval and its final test on E_test, and the command line's errors
-(``run_script``)."""
+progress line, a run's evaluations on E_eval and its final test on E_test, ``Run`` (all of these around the
+training loop: what a script's ``main`` calls besides the algorithm), and the command line's errors (``run_script``)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from typing import Any, Optional
 import numpy as np
 
 from envs.base import UsageError, save_atomic, usable_cores
-from envs.checkpoints import load_checkpoint
+from envs.checkpoints import checkpoint_note, load_checkpoint, save_checkpoint
 from envs.params import param_space
 from envs.protocol import EvaluationStopped, aggregate, eval_set, evaluate_agent, iqm, record_gif, test_set
 from envs.results import write_results
@@ -327,6 +327,105 @@ def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, 
     print(f"test on {test['n']} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")
     print(f"results: {path}")
     return path
+
+
+class Run:
+    """A training run's bookkeeping, none of it the algorithm: the run directory and TensorBoard writer, the
+    ``progress`` that last.pt and results.json keep (curves, best E_eval, phase times, machines), the phase timer,
+    stop requests, the E_eval every ``eval_freq`` steps (paper §5: the best mean's weights are best.pt), last.pt
+    every ``checkpoint_freq`` updates, the console line and the final test. ``start`` begins or resumes it."""
+
+    PHASES = ("env", "inference", "update", "curriculum", "eval")
+
+    def __init__(self, args, method: str, ckpt: dict | None):
+        self.args, self.method = args, method
+        self.run_dir, self.writer = open_run(args, method, resumed=ckpt is not None)  # TensorBoard events in run_dir
+
+    def start(self, ckpt: dict | None, models: dict, device) -> PhaseTimer:
+        """Fresh progress, or the checkpoint's; Ctrl-C and SIGTERM to stop after an update; an E_eval the stopped
+        run still owed. ``models``: what last.pt holds besides the loop (agent, optimizer, curriculum, vec)."""
+        args, self.models, self.agent = self.args, models, models["agent"]
+        self.eval_pairs = eval_set(args.env)[: args.eval_episodes]
+        self.eval_kwargs = dict(
+            device=device, num_envs=args.eval_envs, asynchronous=args.async_envs, max_steps=args.max_episode_steps
+        )
+        fresh = {"eval_curve": [], "curriculum_curve": [], "best": None, "train_time": 0.0}
+        self.progress = fresh if ckpt is None else ckpt["progress"]
+        step, self.start_iteration = (0, 1) if ckpt is None else (ckpt["global_step"], ckpt["iteration"] + 1)
+        # the phase totals live in progress, so last.pt keeps them and a resumed run goes on adding to them
+        self.timer = PhaseTimer(self.PHASES, self.progress.setdefault("timers_s", {}))
+        note_machine(self.progress, step, device)  # each process's CPU in results.json; another kind warns
+        self.start_time, self.start_step, self.last_print = time.time(), step, 0.0
+        self.train_time_before = self.progress["train_time"]
+        self.logs = {"progress": self.progress, "run_dir": self.run_dir, "writer": self.writer, "args": args}
+        self.stop_requested = stop_on_signals()  # Ctrl-C or SIGTERM: finish the update, write last.pt, stop
+        if ckpt is not None and ckpt.get("eval_pending"):  # the run stopped before this step's E_eval: run it now
+            self.evaluate(step)
+        return self.timer
+
+    def evaluate(self, step: int, stop=None) -> bool:
+        """An E_eval (timed as "eval"); False where a stop request cut it short."""
+        self.timer.lap()
+        kwargs = {**self.eval_kwargs, **({} if stop is None else {"stop": stop})}
+        done = evaluate_during_training(self.agent, self.args.env, self.eval_pairs, step=step, **self.logs, **kwargs)
+        self.timer.lap("eval")
+        return done
+
+    def log_episode(self, step: int, ep_return: float, ep_length: int) -> None:
+        self.writer.add_scalar("charts/episodic_return", ep_return, step)
+        self.writer.add_scalar("charts/episodic_length", ep_length, step)
+        self.progress["last_return"] = ep_return
+
+    def log_curriculum(self, step: int, summary: dict, extra: dict) -> None:
+        """The curriculum's state after its update (``progress["curriculum_curve"]``) and its diagnostics."""
+        self.progress["curriculum_curve"].append((step, summary))
+        for k, v in {**summary, **extra}.items():
+            self.writer.add_scalar(f"curriculum/{k}", v, step)
+
+    def failed(self, error: FloatingPointError, step: int) -> FloatingPointError:
+        """The NaN guard's error, saying which checkpoint holds the last good state."""
+        return FloatingPointError(f"{error} at step {step}; {checkpoint_note(self.run_dir)}")
+
+    def end_iteration(self, iteration: int, step: int, losses: dict, lr: float, curriculum, loop: dict) -> None:
+        """After an update: its scalars, the E_eval where due, last.pt where due (``loop``: the rollout's state
+        that a resumed run needs), a stop request (exit 128 + the signal), the console line every 10 s. A stop
+        request skips or ends the evaluation (the resumed run does it first), so that a stop takes one update."""
+        args, writer, progress = self.args, self.writer, self.progress
+        writer.add_scalar("charts/learning_rate", lr, step)
+        for k, v in losses.items():
+            writer.add_scalar(f"losses/{k}", v, step)
+        elapsed = time.time() - self.start_time
+        sps = int((step - self.start_step) / max(elapsed - self.timer.this_process("eval"), 1e-9))
+        writer.add_scalar("charts/SPS", sps, step)
+        self.timer.log(writer, step)
+
+        is_last, eval_pending = iteration == args.num_iterations, False
+        if step // args.eval_freq > (step - args.batch_size) // args.eval_freq or is_last:
+            progress.setdefault("loss_curve", []).append((step, losses))  # this update's diagnostics
+            eval_pending = not self.evaluate(step, stop=lambda: bool(self.stop_requested))
+        progress["train_time"] = self.train_time_before + time.time() - self.start_time
+        if iteration % args.checkpoint_freq == 0 or is_last or self.stop_requested:
+            state = {"global_step": step, "iteration": iteration, "progress": progress, **loop}
+            state["eval_pending"] = eval_pending  # a stop cut this step's E_eval short: the resumed run does it first
+            save_checkpoint(os.path.join(self.run_dir, "last.pt"), args=args, **self.models, **state)
+        if self.stop_requested:  # at the last update too: the final test is then the resumed run's
+            last = os.path.join(self.run_dir, "last.pt")
+            print(f"stopped at step {step}; continue with --resume {last}", file=sys.stderr)
+            raise SystemExit(128 + self.stop_requested[0])
+        if time.time() - self.last_print > 10 or is_last:
+            self.last_print = time.time()
+            eta = (args.num_iterations - iteration) * elapsed / max(iteration - self.start_iteration + 1, 1)
+            print_progress(step, args.total_timesteps, sps, progress, curriculum.describe(), eta)
+
+    def final_test(self, step: int) -> str:
+        """best.pt on E_test (paper §5) and results.json; Ctrl-C and SIGTERM stop at once from here on."""
+        default_signals()
+        extra = {"timers_s": self.timer.totals}
+        path = final_test(
+            self.agent, self.args.env, method=self.method, step=step, extra=extra, **self.logs, **self.eval_kwargs
+        )
+        self.writer.close()
+        return path
 
 
 def run_script(main: Callable, args, script: str):
