@@ -291,11 +291,21 @@ def evaluate_during_training(agent, name: str, pairs, *, step: int, progress: di
     return True
 
 
+def return_summary(returns: list[float]) -> dict:
+    """``{n, mean, median, min, max}`` of some episodes' returns (``{n: 0}`` for none)."""
+    if not returns:
+        return {"n": 0}
+    r = np.asarray(returns, dtype=np.float64)
+    return {"n": len(r), "mean": float(r.mean()), "median": float(np.median(r)), "min": float(r.min()), "max": float(r.max())}
+
+
 def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, writer, step: int, extra: dict, **kwargs):
     """The final test (paper §5): ``best.pt`` on the first ``args.test_episodes`` pairs of E_test, aggregated and
     written with the run's curves to ``results.json`` (``extra.loss_curve``: ``[step, {value_loss, policy_loss,
     entropy, approx_kl, old_approx_kl, clipfrac, box_excess, beyond_box, explained_variance}]`` of the update at each
-    E_eval). ``kwargs`` go to :func:`evaluate`. Returns the path of ``results.json``."""
+    E_eval; ``extra.train_curve``: ``[step, {n, mean, median, min, max}]`` of the returns of the training episodes
+    that ended since the previous E_eval, the stochastic policy on the curriculum's psi, beside E_eval's
+    deterministic policy on fixed psi). ``kwargs`` go to :func:`evaluate`. Returns the path of ``results.json``."""
     best = load_checkpoint(os.path.join(run_dir, "best.pt"))
     agent.load_state_dict(best["agent"])
     test_machine = machine(step, kwargs.get("device", "cpu"))  # the test's own CPU: its records are bit-exact there
@@ -322,6 +332,7 @@ def final_test(agent, name: str, *, run_dir, args, method: str, progress: dict, 
             "test_machine": test_machine,
             "test_time_s": time.time() - t0,
             "loss_curve": progress.get("loss_curve", []),
+            "train_curve": progress.get("train_curve", []),
         },
     )
     print(f"test on {test['n']} E_test episodes: mean {test['mean']:.1f} +- {test['std']:.1f}, IQM {test['iqm']:.1f}")
@@ -354,6 +365,7 @@ class Run:
         step, self.start_iteration = (0, 1) if ckpt is None else (ckpt["global_step"], ckpt["iteration"] + 1)
         # the phase totals live in progress, so last.pt keeps them and a resumed run goes on adding to them
         self.timer = PhaseTimer(self.PHASES, self.progress.setdefault("timers_s", {}))
+        self.progress.setdefault("returns_since_eval", [])  # the training episodes' returns, for train_curve
         note_machine(self.progress, step, device)  # each process's CPU in results.json; another kind warns
         self.start_time, self.start_step, self.last_print = time.time(), step, 0.0
         self.train_time_before = self.progress["train_time"]
@@ -375,6 +387,7 @@ class Run:
         self.writer.add_scalar("charts/episodic_return", ep_return, step)
         self.writer.add_scalar("charts/episodic_length", ep_length, step)
         self.progress["last_return"] = ep_return
+        self.progress["returns_since_eval"].append(ep_return)
 
     def log_curriculum(self, step: int, summary: dict, extra: dict) -> None:
         """The curriculum's state after its update (``progress["curriculum_curve"]``) and its diagnostics."""
@@ -402,6 +415,8 @@ class Run:
         is_last, eval_pending = iteration == args.num_iterations, False
         if step // args.eval_freq > (step - args.batch_size) // args.eval_freq or is_last:
             progress.setdefault("loss_curve", []).append((step, losses))  # this update's diagnostics
+            returns, progress["returns_since_eval"] = progress["returns_since_eval"], []
+            progress.setdefault("train_curve", []).append((step, return_summary(returns)))
             eval_pending = not self.evaluate(step, stop=lambda: bool(self.stop_requested))
         progress["train_time"] = self.train_time_before + time.time() - self.start_time
         if iteration % args.checkpoint_freq == 0 or is_last or self.stop_requested:

@@ -5,7 +5,10 @@ under way): the E_eval means, the PPO update's diagnostics and the curriculum's 
     python experiments/trace.py runs/<run>/last.pt --window 50000
 
 Each row is a window of ``--window`` steps (default 100k, ten E_eval at the default --eval-freq): the median of
-the E_eval means in it with their min and max; the median entropy and approx_kl of the updates logged at those
+the E_eval means in it with their min and max; where the run logged them (``extra.train_curve``), the median of
+the training episodes' returns per E_eval interval (the stochastic policy on the curriculum's psi: a collapse
+lowers it with E_eval, a gap that only E_eval shows is the deterministic policy's or the psi it never trained
+on); the median entropy and approx_kl of the updates logged at those
 E_eval steps (``extra.loss_curve``), and their median ``beyond_box`` where the run logged it (the share of a
 minibatch's rows whose policy mean lies more than 2 stds beyond the action box: a mean that the env's clipping
 no longer holds back); and each curriculum bound as its window's last update left it (``upper_*``
@@ -33,13 +36,14 @@ import envs  # noqa: E402
 LOSS_KEYS = ("entropy", "approx_kl", "beyond_box")  # the update's diagnostics shown, each as its window's median
 
 
-def load_curves(path: str) -> tuple[str, list, list, list]:
-    """(env name, eval_curve, curriculum_curve, loss_curve) of a results.json or a last.pt."""
+def load_curves(path: str) -> tuple[str, list, list, list, list]:
+    """(env name, eval_curve, curriculum_curve, loss_curve, train_curve) of a results.json or a last.pt."""
     if not Path(path).is_file():
         raise envs.UsageError(f"no file at {path}")
     if path.endswith(".json"):
         r = envs.read_results(path)
-        return r["env"], r["eval_curve"], r["curriculum_curve"], r.get("extra", {}).get("loss_curve", [])
+        extra = r.get("extra", {})
+        return r["env"], r["eval_curve"], r["curriculum_curve"], extra.get("loss_curve", []), extra.get("train_curve", [])
     ckpt = envs.load_checkpoint(path)
     progress = ckpt.get("progress") if isinstance(ckpt, dict) else None
     if not isinstance(progress, dict) or "args" not in ckpt:
@@ -47,16 +51,20 @@ def load_curves(path: str) -> tuple[str, list, list, list]:
     name = ckpt["args"].get("env") or ENV_OF_ID.get(ckpt["args"].get("env_id"))
     if name not in envs.ENV_IDS:
         raise envs.UsageError(f"{path}: unknown environment {ckpt['args'].get('env_id')!r}")
-    return name, progress["eval_curve"], progress["curriculum_curve"], progress.get("loss_curve", [])
+    curves = (progress.get(k, []) for k in ("loss_curve", "train_curve"))
+    return name, progress["eval_curve"], progress["curriculum_curve"], *curves
 
 
-def trace(env_name: str, eval_curve, curriculum_curve, loss_curve, window: int) -> list[dict]:
+def trace(env_name: str, eval_curve, curriculum_curve, loss_curve, window: int, train_curve=()) -> list[dict]:
     """One dict per window that holds an E_eval or an update: its steps and what the module docstring says."""
     space = envs.param_space(env_name)
     by_window: dict[int, dict[str, list]] = {}  # the window (k * window, (k + 1) * window]: its last E_eval is at the end
-    for key, curve in (("evals", [(s, m) for s, m, _ in eval_curve]), ("losses", loss_curve), ("bounds", curriculum_curve)):
+    trains = [(s, r["median"]) for s, r in train_curve if r["n"]]
+    curves = (("evals", [(s, m) for s, m, _ in eval_curve]), ("losses", loss_curve), ("bounds", curriculum_curve))
+    for key, curve in (*curves, ("trains", trains)):
         for step, value in curve:
-            by_window.setdefault((step - 1) // window, {"evals": [], "losses": [], "bounds": []})[key].append(value)
+            empty = {"evals": [], "losses": [], "bounds": [], "trains": []}
+            by_window.setdefault((step - 1) // window, empty)[key].append(value)
     rows = []
     for k in sorted(by_window):
         evals, losses, bounds = (by_window[k][key] for key in ("evals", "losses", "bounds"))
@@ -65,6 +73,8 @@ def trace(env_name: str, eval_curve, curriculum_curve, loss_curve, window: int) 
         row = {"steps": (k * window, (k + 1) * window), "n_eval": len(evals)}
         if evals:
             row.update(eval_median=float(np.median(evals)), eval_min=float(min(evals)), eval_max=float(max(evals)))
+        if by_window[k]["trains"]:
+            row["train_median"] = float(np.median(by_window[k]["trains"]))
         for key in LOSS_KEYS:
             values = [float(d[key]) for d in losses if key in d]
             if values:
@@ -82,7 +92,8 @@ def trace(env_name: str, eval_curve, curriculum_curve, loss_curve, window: int) 
 def format_rows(rows: list[dict]) -> str:
     bound_keys = sorted({k for r in rows for k in r if k.startswith(("upper_", "lower_"))})
     loss_keys = [k for k in LOSS_KEYS if k != "beyond_box" or any(k in r for r in rows)]  # older runs lack it
-    head = ["steps (k)", "E_eval median [min, max]", *loss_keys, *bound_keys]
+    train = ["training return"] if any("train_median" in r for r in rows) else []  # older runs lack it
+    head = ["steps (k)", "E_eval median [min, max]", *train, *loss_keys, *bound_keys]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         a, b = r["steps"]
@@ -91,6 +102,8 @@ def format_rows(rows: list[dict]) -> str:
             cells.append(f"{r['eval_median']:.1f} [{r['eval_min']:.1f}, {r['eval_max']:.1f}] (n={r['n_eval']})")
         else:
             cells.append("—")
+        if train:
+            cells.append(f"{r['train_median']:.1f}" if "train_median" in r else "—")
         cells += [f"{r[k]:.3g}" if k in r else "—" for k in loss_keys]
         cells += [f"{r[k][0]:.4g} (u {r[k][1]:.2f})" if k in r else "—" for k in bound_keys]
         lines.append("| " + " | ".join(cells) + " |")
@@ -105,8 +118,8 @@ def main(argv=None) -> int:
     try:
         if cli.window <= 0:
             raise envs.UsageError(f"--window must be > 0, got {cli.window}")
-        env_name, eval_curve, curriculum_curve, loss_curve = load_curves(cli.run)
-        rows = trace(env_name, eval_curve, curriculum_curve, loss_curve, cli.window)
+        env_name, eval_curve, curriculum_curve, loss_curve, train_curve = load_curves(cli.run)
+        rows = trace(env_name, eval_curve, curriculum_curve, loss_curve, cli.window, train_curve)
     except (envs.UsageError, envs.ResultsError) as e:
         print(f"trace.py: error: {e}", file=sys.stderr)
         return 2

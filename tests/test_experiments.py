@@ -1095,6 +1095,12 @@ def test_trace_takes_medians_per_window_and_the_bounds_at_each_windows_end():
     assert [r["beyond_box"] for r in rows] == pytest.approx([0.2, 0.5])
     lines = trace.format_rows(rows).splitlines()
     assert lines[0].endswith("| entropy | approx_kl | beyond_box |") and lines[2].endswith("| 0.02 | 0.2 |")
+    trained = [[s, {"n": 2, "median": float(m)}] for s, m in zip(steps, [10, 30, 20, 50, 60, 40])] + [[70_000, {"n": 0}]]
+    rows = trace.trace("walker", evals, bounds, losses, window=30_000, train_curve=trained)
+    assert [r.get("train_median") for r in rows] == [20.0, 50.0, None]  # an interval without episodes: nothing
+    lines = trace.format_rows(rows).splitlines()
+    assert lines[0].startswith("| steps (k) | E_eval median [min, max] | training return | entropy |")
+    assert lines[2].startswith("| 0–30 | 2.0 [1.0, 5.0] (n=3) | 20.0 | 3.8 |") and lines[4].startswith("| 60–90 | — | — |")
 
 
 def test_trace_reads_a_finished_runs_results_json_and_last_pt_alike(tiny_checkpoint, capsys):

@@ -312,6 +312,23 @@ def test_same_seed_same_result(tmp_path, smoke_run):
     assert all(set(losses) == keys and 0 <= losses["clipfrac"] <= 1 for _, losses in a["extra"]["loss_curve"])
     assert all(losses["box_excess"] >= 0 and 0 <= losses["beyond_box"] <= 1 for _, losses in a["extra"]["loss_curve"])
     assert a["extra"]["loss_curve"][0][1]["entropy"] == pytest.approx(4 * (0.5 + 0.5 * np.log(2 * np.pi)), abs=0.3)
+    # the training episodes' returns between E_evals: 4 envs x 500 steps, episodes of at most 200 steps (>= 8 ended)
+    assert a["extra"]["train_curve"] == b["extra"]["train_curve"]
+    assert [row[0] for row in a["extra"]["train_curve"]] == [row[0] for row in a["eval_curve"]]
+    summaries = [r for _, r in a["extra"]["train_curve"]]
+    assert sum(r["n"] for r in summaries) >= 8
+    assert all(r["min"] <= r["median"] <= r["max"] and r["min"] <= r["mean"] <= r["max"] for r in summaries if r["n"])
+
+
+def test_a_resumed_run_keeps_the_training_returns_since_its_last_eval(tmp_path):
+    args = [*SMOKE, "--total-timesteps", "4000", "--eval-freq", "2000", "--checkpoint-freq", "1"]
+    run(args, tmp_path, "whole")
+    last = kill_after_first_checkpoint(SCRIPT, args, tmp_path, "killed")
+    # step 1000, between two E_evals: 4 envs x 250 steps with episodes of at most 200 steps, so >= 4 have ended
+    assert len(torch.load(last, weights_only=False)["progress"]["returns_since_eval"]) >= 4
+    run(["--resume", str(last)], tmp_path, "ignored")
+    whole, resumed = (envs.read_results(tmp_path / n / "results.json")["extra"]["train_curve"] for n in ("whole", "killed"))
+    assert resumed == whole and [step for step, _ in whole] == [2000, 4000]
 
 
 @SHARED
@@ -326,6 +343,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, whole_run):
     assert resumed["eval_curve"] == whole["eval_curve"]
     assert resumed["test_episodes"] == whole["test_episodes"]
     assert resumed["extra"]["loss_curve"] == whole["extra"]["loss_curve"]
+    assert resumed["extra"]["train_curve"] == whole["extra"]["train_curve"]  # the returns since the last E_eval kept
     assert resumed["curriculum_curve"][-1][0] == 4000
     # the phase times go on from the checkpoint's: results.json times the whole run, not only its last process
     assert saved_timers["update"] > 0 and all(resumed["extra"]["timers_s"][k] > v for k, v in saved_timers.items())
