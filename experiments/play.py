@@ -7,20 +7,24 @@
     python experiments/play.py runs/<run>/best.pt --render human                   # a window (needs a display)
     python experiments/play.py runs/<run>/last.pt --actions                        # where the policy's actions lie
     python experiments/play.py runs/<run>/last.pt --eval-set --sampled             # E_eval's pairs, the training policy
+    python experiments/play.py runs/<run>/last.pt --eval-set --clipped-mean        # the executed action's mean
 
 The checkpoint (``best.pt`` or ``last.pt``) holds the arguments of the run that wrote it; they say which script
-built the agent (``exp_name``), for which env and with which settings. Each episode's return and the env's
-metrics are printed, one line per episode. The policy is the deterministic one the protocol evaluates (the mean
-action); ``--sampled`` runs the training policy instead (a sample of the Gaussian, seeded by ``--seed``), so that a
-policy whose mean left the box can be told from one that lost what it learned. ``--eval-set`` runs E_eval's pairs,
-one episode at a time: the trainer runs them 4 side by side, and floats summed in another order can take a car
-elsewhere, so its returns need not be the run's E_eval.
+built the agent (``exp_name``), for which env and with which settings. Each episode's return and the env's metrics
+are printed, one line per episode. The policy is the deterministic one the protocol evaluates (the mean action);
+``--sampled`` runs the training policy instead (a sample of the Gaussian, seeded by ``--seed``), so that a policy
+whose mean left the box can be told from one that lost what it learned; ``--clipped-mean`` acts with the mean of
+the action the env executes, E[clip(a)] for a ~ N(mu, sigma), which is the mean action only where the Gaussian
+lies well inside the box (a brake mean below 0 never brakes, its samples do whenever they land above 0).
+``--eval-set`` runs E_eval's pairs, one episode at a time: the trainer runs them 4 side by side, and floats summed
+in another order can take a car elsewhere, so its returns need not be the run's E_eval.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import os
 import sys
 from pathlib import Path
@@ -78,16 +82,31 @@ def load_run(path: str):
     return agent.eval(), name, module, args, ckpt
 
 
+def clipped_mean(mu, sigma, low, high):
+    """E[clip(a, low, high)] for a ~ N(mu, sigma), per dimension: low P(a < low) + high P(a > high) plus the
+    Gaussian's mass and first moment between them."""
+    import torch  # lazily, as the environments do not need it
+
+    alpha, beta = (low - mu) / sigma, (high - mu) / sigma
+    cdf_a, cdf_b = torch.special.ndtr(alpha), torch.special.ndtr(beta)
+    pdf = lambda t: torch.exp(-0.5 * t**2) / math.sqrt(2 * math.pi)  # noqa: E731
+    return low * cdf_a + high * (1 - cdf_b) + mu * (cdf_b - cdf_a) + sigma * (pdf(alpha) - pdf(beta))
+
+
 class ActionLog:
     """An agent whose mean actions are kept, as the policy gives them (before the env's clip to the box); with
-    ``sampled`` it acts with a sample of its training policy instead of the mean."""
+    ``sampled`` it acts with a sample of its training policy instead of the mean, with ``clipped`` with the mean of
+    the clipped action (:func:`clipped_mean`)."""
 
-    def __init__(self, agent, sampled: bool = False):
-        self.agent, self.sampled, self.actions = agent, sampled, []
+    def __init__(self, agent, sampled: bool = False, clipped: bool = False):
+        self.agent, self.sampled, self.clipped, self.actions = agent, sampled, clipped, []
 
     def act(self, x, psi):
         action = self.agent.act(x, psi)
         self.actions.append(action.detach().cpu().numpy().copy())
+        if self.clipped:
+            sigma = self.agent.actor_logstd.exp().expand_as(action)
+            return clipped_mean(action, sigma, self.agent.act_low, self.agent.act_high)
         return self.agent.get_action_and_value(x, psi)[0] if self.sampled else action
 
 
@@ -138,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
     parser.add_argument("--actions", action="store_true", help="also print the mean actions' range and share outside the box")
     parser.add_argument("--sampled", action="store_true", help="act with a sample of the training policy, not its mean")
+    parser.add_argument("--clipped-mean", action="store_true", help="act with E[clip(a)] of the policy, not its mean")
     parser.add_argument("--eval-set", action="store_true", help="run E_eval's pairs (psi, seed), not --params")
     cli = parser.parse_args(argv)
     if cli.render != "human":
@@ -149,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
             raise envs.UsageError(f"--strip-frames must be >= 1, got {cli.strip_frames}")
         if cli.max_episode_steps is not None and cli.max_episode_steps < 1:
             raise envs.UsageError(f"--max-episode-steps must be >= 1, got {cli.max_episode_steps}")
+        if cli.sampled and cli.clipped_mean:
+            raise envs.UsageError("--sampled and --clipped-mean are two policies: choose one")
         if cli.eval_set and (cli.params is not None or cli.episodes != 1 or cli.seed != 0 and not cli.sampled):
             raise envs.UsageError("--eval-set runs E_eval's own psi and seeds: drop --params, --episodes and --seed")
         if cli.render == "human" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
@@ -164,13 +186,13 @@ def main(argv: list[str] | None = None) -> int:
             import torch  # lazily, as the environments do not need it
 
             torch.manual_seed(cli.seed)
-        logged = ActionLog(agent, cli.sampled)
+        logged = ActionLog(agent, cli.sampled, cli.clipped_mean)
         if cli.render == "human":
             show = {"render_mode": "human", "max_steps": cli.max_episode_steps}
             records = [envs.protocol.play_episode(logged, name, pair, **show)[0] for pair in pairs]
         else:
             records = envs.evaluate_agent(logged, name, pairs, num_envs=1, asynchronous=False, max_steps=cli.max_episode_steps)
-        shown = ActionLog(agent, cli.sampled)  # for the pictures: their actions stay out of --actions' log
+        shown = ActionLog(agent, cli.sampled, cli.clipped_mean)  # for the pictures: their actions stay out of --actions' log
         if cli.gif:
             envs.record_gif(shown, name, pairs[0], cli.gif, max_steps=cli.max_episode_steps)
         if cli.strip:
@@ -179,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"play.py: error: {e}", file=sys.stderr)
         return 2
     psi_of = lambda v: f"psi = ({', '.join(f'{n}={x:g}' for n, x in zip(space.names, v))})"  # noqa: E731
-    print(f"{name}, {'E_eval' if cli.eval_set else psi_of(psi)}" + (", the sampled training policy" if cli.sampled else ""))
+    policy = ", the sampled training policy" if cli.sampled else ", the clipped action's mean" if cli.clipped_mean else ""
+    print(f"{name}, {'E_eval' if cli.eval_set else psi_of(psi)}{policy}")
     for r in records:
         metrics = ", ".join(f"{k} {r[k]:.3g}" if isinstance(r[k], float) else f"{k} {r[k]}" for k in METRICS[name] if k in r)
         where = f"{psi_of(r['params'])}, " if cli.eval_set else ""

@@ -782,6 +782,22 @@ def test_play_sampled_and_eval_set(tiny_checkpoint, capsys):
         assert line.startswith(f"psi = (f={psi[0]:g}, rho={psi[1]:g}, s={psi[2]:g}), seed {seed}: return "), line
 
 
+def test_clipped_mean_is_the_mean_of_the_clipped_gaussian(tiny_checkpoint, capsys):
+    play = load_script(ROOT / "experiments" / "play.py")
+    mu, sigma = torch.tensor([-3.0, -0.7, 0.0, 0.4, 0.9, 5.0]), torch.tensor([0.5, 0.7, 1.0, 0.01, 0.3, 0.2])
+    low, high = torch.zeros(6), torch.ones(6)
+    samples = (mu + sigma * torch.randn(400_000, 6, generator=torch.Generator().manual_seed(0))).clamp(low, high)
+    torch.testing.assert_close(play.clipped_mean(mu, sigma, low, high), samples.mean(0), atol=3e-3, rtol=0)
+    got = play.clipped_mean(mu, sigma, low, high)
+    assert got[0] < 1e-4 and got[3] == pytest.approx(0.4, abs=1e-6) and got[5] == pytest.approx(1.0, abs=1e-6)
+    assert got[1] > 0.05  # a brake mean of -0.7: the mean action never brakes, the executed one does on average
+    argv = [str(tiny_checkpoint), "--params", "2.9", "0.2", "0.01", "--max-episode-steps", "30"]
+    assert play.main([*argv, "--clipped-mean"]) == 0
+    assert capsys.readouterr().out.splitlines()[0] == "walker, psi = (f=2.9, rho=0.2, s=0.01), the clipped action's mean"
+    assert play.main([*argv, "--clipped-mean", "--sampled"]) == 2
+    assert "--sampled and --clipped-mean are two policies: choose one" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("agent", ["walker_reparam_seed0.pt", "walker_reparam_normalized_seed2.pt"])
 def test_the_committed_walker_agent_plays_as_the_readme_says(capsys, agent):
     """results/pretrained/walker_reparam_*.pt still load into today's agent and walk the easiest course."""
