@@ -362,7 +362,7 @@ class Run:
         )
         fresh = {"eval_curve": [], "curriculum_curve": [], "best": None, "train_time": 0.0}
         self.progress = fresh if ckpt is None else ckpt["progress"]
-        step, self.start_iteration = (0, 1) if ckpt is None else (ckpt["global_step"], ckpt["iteration"] + 1)
+        step = 0 if ckpt is None else ckpt["global_step"]
         # the phase totals live in progress, so last.pt keeps them and a resumed run goes on adding to them
         self.timer = PhaseTimer(self.PHASES, self.progress.setdefault("timers_s", {}))
         self.progress.setdefault("returns_since_eval", [])  # the training episodes' returns, for train_curve
@@ -429,7 +429,8 @@ class Run:
             raise SystemExit(128 + self.stop_requested[0])
         if time.time() - self.last_print > 10 or is_last:
             self.last_print = time.time()
-            eta = (args.num_iterations - iteration) * elapsed / max(iteration - self.start_iteration + 1, 1)
+            done_here = (step - self.start_step) // args.batch_size  # the updates this process made
+            eta = (args.num_iterations - iteration) * elapsed / max(done_here, 1)
             print_progress(step, args.total_timesteps, sps, progress, curriculum.describe(), eta)
 
     def final_test(self, step: int) -> str:

@@ -93,21 +93,26 @@ def clipped_mean(mu, sigma, low, high):
     return low * cdf_a + high * (1 - cdf_b) + mu * (cdf_b - cdf_a) + sigma * (pdf(alpha) - pdf(beta))
 
 
-class ActionLog:
-    """An agent whose mean actions are kept, as the policy gives them (before the env's clip to the box); with
-    ``sampled`` it acts with a sample of its training policy instead of the mean, with ``clipped`` with the mean of
-    the clipped action (:func:`clipped_mean`)."""
+POLICIES = {"mean": "", "sampled": ", the sampled training policy", "clipped-mean": ", the clipped action's mean"}
 
-    def __init__(self, agent, sampled: bool = False, clipped: bool = False):
-        self.agent, self.sampled, self.clipped, self.actions = agent, sampled, clipped, []
+
+class ActionLog:
+    """An agent whose mean actions are kept, as the policy gives them (before the env's clip to the box). It acts
+    with ``policy`` (a key of POLICIES): the mean action, a sample of its training policy, or the mean of the
+    clipped action (:func:`clipped_mean`)."""
+
+    def __init__(self, agent, policy: str = "mean"):
+        self.agent, self.policy, self.actions = agent, policy, []
 
     def act(self, x, psi):
         action = self.agent.act(x, psi)
         self.actions.append(action.detach().cpu().numpy().copy())
-        if self.clipped:
+        if self.policy == "sampled":
+            return self.agent.get_action_and_value(x, psi)[0]
+        if self.policy == "clipped-mean":
             sigma = self.agent.actor_logstd.exp().expand_as(action)
             return clipped_mean(action, sigma, self.agent.act_low, self.agent.act_high)
-        return self.agent.get_action_and_value(x, psi)[0] if self.sampled else action
+        return action
 
 
 def describe_actions(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> str:
@@ -186,13 +191,14 @@ def main(argv: list[str] | None = None) -> int:
             import torch  # lazily, as the environments do not need it
 
             torch.manual_seed(cli.seed)
-        logged = ActionLog(agent, cli.sampled, cli.clipped_mean)
+        policy = "sampled" if cli.sampled else "clipped-mean" if cli.clipped_mean else "mean"
+        logged = ActionLog(agent, policy)
         if cli.render == "human":
             show = {"render_mode": "human", "max_steps": cli.max_episode_steps}
             records = [envs.protocol.play_episode(logged, name, pair, **show)[0] for pair in pairs]
         else:
             records = envs.evaluate_agent(logged, name, pairs, num_envs=1, asynchronous=False, max_steps=cli.max_episode_steps)
-        shown = ActionLog(agent, cli.sampled, cli.clipped_mean)  # for the pictures: their actions stay out of --actions' log
+        shown = ActionLog(agent, policy)  # for the pictures: their actions stay out of --actions' log
         if cli.gif:
             envs.record_gif(shown, name, pairs[0], cli.gif, max_steps=cli.max_episode_steps)
         if cli.strip:
@@ -201,8 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"play.py: error: {e}", file=sys.stderr)
         return 2
     psi_of = lambda v: f"psi = ({', '.join(f'{n}={x:g}' for n, x in zip(space.names, v))})"  # noqa: E731
-    policy = ", the sampled training policy" if cli.sampled else ", the clipped action's mean" if cli.clipped_mean else ""
-    print(f"{name}, {'E_eval' if cli.eval_set else psi_of(psi)}{policy}")
+    print(f"{name}, {'E_eval' if cli.eval_set else psi_of(psi)}{POLICIES[policy]}")
     for r in records:
         metrics = ", ".join(f"{k} {r[k]:.3g}" if isinstance(r[k], float) else f"{k} {r[k]}" for k in METRICS[name] if k in r)
         where = f"{psi_of(r['params'])}, " if cli.eval_set else ""

@@ -7,15 +7,14 @@ under way): the E_eval means, the PPO update's diagnostics and the curriculum's 
 Each row is a window of ``--window`` steps (default 100k, ten E_eval at the default --eval-freq): the median of
 the E_eval means in it with their min and max; where the run logged them (``extra.train_curve``), the median of
 the training episodes' returns per E_eval interval (the stochastic policy on the curriculum's psi: a collapse
-lowers it with E_eval, a gap that only E_eval shows is the deterministic policy's or the psi it never trained
-on); the median entropy and approx_kl of the updates logged at those
-E_eval steps (``extra.loss_curve``), and their median ``beyond_box`` where the run logged it (the share of a
-minibatch's rows whose policy mean lies more than 2 stds beyond the action box: a mean that the env's clipping
-no longer holds back); and each curriculum bound as its window's last update left it (``upper_*``
-or ``lower_*``, in the parameter's units and, in brackets, as the fraction u of its range; Vanilla's are its one
-psi, Random's psi_max; SPRL's and ALP-GMM's distributions have no bound to show). The results READMEs
-quote these numbers as "medians per 100k". A collapse shows as entropy or approx_kl leaving its band, a decline
-that best.pt hides as an E_eval median falling below the best.
+lowers it with E_eval, a gap that only E_eval shows is the deterministic policy's or the psi it never trained on);
+the median entropy and approx_kl of the updates logged at those E_eval steps (``extra.loss_curve``), and their
+median ``beyond_box`` where the run logged it (the share of a minibatch's rows whose policy mean lies more than 2
+stds beyond the action box: a mean that the env's clipping no longer holds back); and each curriculum bound as its
+window's last update left it (``upper_*`` or ``lower_*``, in the parameter's units and, in brackets, as the
+fraction u of its range; Vanilla's are its one psi, Random's psi_max; SPRL's and ALP-GMM's distributions have no
+bound to show). The results READMEs quote these numbers as "medians per 100k". A collapse shows as entropy or
+approx_kl leaving its band, a decline that best.pt hides as an E_eval median falling below the best.
 """
 
 from __future__ import annotations
