@@ -35,7 +35,7 @@ Several RUNS_DIRs may be given (e.g. ``results/walker results/walker_normalized`
 variant of its method's defaults is a method of its own: ``--bound-rule normalized`` makes ``reparam`` the method
 ``reparam+normalized`` ("Reparam (normalized)"), ``--beta-pull`` adds ``+pull``, and for the CarRacing screen's runs
 the options since retired ``--policy beta`` ``+beta``, ``--policy tanh-mean`` ``+tanhmean``, ``--norm-reward``
-``+normrew``. Such a row sits after its base method's, and
+``+normrew``; ``--box-coef`` above 0 adds ``+box``. Such a row sits after its base method's, and
 its "paper" cells are its base method's (the paper's claim about the method). ``--methods`` takes these names too.
 
 ``--readme README.md`` also writes each table into that file, between the lines ``<!-- report:NAME -->`` and
@@ -144,6 +144,7 @@ VARIANTS = {
     "beta": "Beta policy",
     "tanhmean": "tanh mean",
     "normrew": "reward scaling",
+    "box": "box penalty",
 }
 
 
@@ -157,6 +158,7 @@ def run_method(r: dict) -> str:
     suffix = "+normalized" * (args.get("bound_rule") == "normalized") + "+pull" * bool(args.get("beta_pull"))
     suffix += {"beta": "+beta", "tanh-mean": "+tanhmean"}.get(args.get("policy"), "")
     suffix += "+normrew" * bool(args.get("norm_reward"))
+    suffix += "+box" * bool(args.get("box_coef"))
     return canonical_method(r["method"]) + suffix
 
 
