@@ -1015,6 +1015,80 @@ def test_psi_probe_shows_the_policy_a_clipped_psi_and_leaves_the_env_alone(tiny_
         assert needle in err and err.count("\n") == 1, (argv, err)
 
 
+# -- value_probe --------------------------------------------------------------------------------------------------
+def test_value_probe_reads_v_along_each_parameter_and_the_curriculums_gradient(tiny_checkpoint, tmp_path, capsys):
+    probe = load_script(ROOT / "experiments" / "value_probe.py")
+    space = envs.param_space("walker")
+    low, high = space.low.astype(float), space.high.astype(float)
+    w = torch.tensor([1.0, -20.0, 300.0])
+
+    class Linear:  # V(x, psi) = psi . w + x's first feature: known values and gradient
+        def get_value(self, x, psi):
+            return (psi @ w + x[:, 0]).unsqueeze(-1)
+
+    x = np.arange(6, dtype=np.float32).reshape(3, 2)
+    psi = np.array([2.5, 0.1, 0.005])
+    assert probe.mean_value(Linear(), x, psi) == pytest.approx(float(psi @ w.numpy()) + 2.0, rel=1e-6)
+    u_t = np.array([0.5, 0.25, 1.0])
+    z = np.random.default_rng(0).random((3, 3))  # the probe's own draw for 3 observations
+    expected = z.mean(0) * (high - low) * w.numpy()  # d/du mean_i (low + width z_i u) . w
+    assert np.allclose(probe.curriculum_gradient(Linear(), x, u_t, low, high), expected, rtol=1e-5)
+
+    # a real checkpoint: the grid's V, its slopes, the bound at the checkpoint's step and the gradient there, which a
+    # central difference of the same objective agrees with
+    results = tiny_checkpoint.parent / "results.json"
+    out = tmp_path / "probe.json"
+    argv = [str(tiny_checkpoint), "--results", str(results), "--points", "3", "--episodes", "1", "--max-episode-steps", "40"]
+    assert probe.main([*argv, "--at", "rho=0.1", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["observations"] == 40 and doc["others"] == [2.0, 0.1, 0.0] and doc["git_commit"] == envs.git_commit()
+    f = doc["params"]["f"]
+    assert f["u"] == [0.0, 0.5, 1.0] and np.allclose(f["psi"], [2.0, 2.5, 3.0])
+    assert np.allclose(f["slope_u"], np.diff(f["V"]) / 0.5)
+    agent, *_ = load_script(ROOT / "experiments" / "play.py").load_run(str(tiny_checkpoint))
+    obs = probe.collect_observations(agent, "walker", 1, 40, 500)
+    assert f["V"][1] == pytest.approx(probe.mean_value(agent, obs, np.array([2.5, 0.1, 0.0])), abs=1e-6)
+    step = envs.load_checkpoint(tiny_checkpoint)["global_step"]
+    record = [rec for s, rec in envs.read_results(results)["curriculum_curve"] if s <= step][-1]
+    bound = np.array([record[f"upper_{n}"] for n in space.names])
+    assert np.allclose(doc["bound"]["psi_t"], bound) and np.allclose(doc["bound"]["u_t"], (bound - low) / (high - low))
+    g, h = np.array(doc["bound"]["g_u"]), 1e-2
+    zz = torch.as_tensor(np.random.default_rng(0).random((len(obs), 3)), dtype=torch.float32)
+
+    def objective(u):
+        psi_i = torch.as_tensor(low, dtype=torch.float32) + torch.as_tensor(high - low, dtype=torch.float32) * zz * u
+        with torch.no_grad():
+            return float(agent.get_value(torch.as_tensor(obs), psi_i).mean())
+
+    for j in range(3):
+        e = np.eye(3)[j] * h
+        central = (
+            objective(torch.as_tensor(doc["bound"]["u_t"] + e, dtype=torch.float32))
+            - objective(torch.as_tensor(doc["bound"]["u_t"] - e, dtype=torch.float32))
+        ) / (2 * h)
+        assert g[j] == pytest.approx(central, rel=0.05, abs=1e-4)
+    text = capsys.readouterr().out
+    assert "others at f=2, rho=0.1, s=0" in text and "the curriculum's gradient there, g_u: f " in text
+
+    # bad input: one clear line each
+    for extra, needle in (
+        (["--at", "g=1"], "expected NAME=VALUE with NAME in"),
+        (["--at", "f=5"], "f must be in [2, 3]"),
+        (["--at", "f=x"], "cannot read 'x' as a number"),
+        (["--points", "1"], "--points must be >= 2"),
+        (["--episodes", "11"], "--episodes must be in [1, 10]"),
+        (["--max-obs", "0"], "--max-obs must be >= 1"),
+    ):
+        assert probe.main([str(tiny_checkpoint), *extra]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1, (extra, err)
+    other = tmp_path / "other" / "results.json"
+    other.parent.mkdir()
+    other.write_text(results.read_text().replace('"env": "walker"', '"env": "carracing"'))
+    assert probe.main([str(tiny_checkpoint), "--results", str(other)]) == 2
+    assert "a carracing run, the checkpoint is walker's" in capsys.readouterr().err
+
+
 def test_sweep_status_reads_the_run_directories(tmp_path, capsys):
     import os
 
