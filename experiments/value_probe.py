@@ -5,14 +5,15 @@
 
 Reparam raises a bound where V falls as the bound rises, and it asks V only at psi <= psi_t, its own samples: what
 the critic says beyond the bound is never used, and where its slope at the bound is wrong, no training episode
-beyond the bound ever corrects it. This probe collects observations x from the checkpoint's deterministic policy
-on the first ``--episodes`` E_eval pairs (one env; each episode cut at ``--max-episode-steps``), keeps at most
+beyond the bound ever corrects it. This probe collects observations x from the checkpoint's deterministic policy on
+the first ``--episodes`` E_eval pairs (one env; each episode cut at ``--max-episode-steps``), keeps at most
 ``--max-obs`` of them (evenly spaced), and for each parameter j gives mean_x V(x, psi) with psi_j on an even grid
-of [psi_min_j, psi_max_j] and the other parameters at psi_min, the corner every curriculum starts from
-(``--at NAME=VALUE`` moves one), with the slope between neighbouring points in u = (psi - psi_min) / (psi_max -
-psi_min). With ``--results`` (the run's results.json) it also gives the run's curriculum bound at the checkpoint's
-step and the gradient the curriculum takes there, g_u = d/du_t mean_i V(x_i, psi_min + (psi_max - psi_min) * z_i *
-u_t) with z_i ~ U[0, 1]^d (beta 0), on these observations instead of a training batch.
+of [psi_min_j, psi_max_j] and the other parameters at psi_min, the corner every curriculum starts from (``--at
+NAME=VALUE`` moves one), with the slope between neighbouring points in u = (psi - psi_min) / (psi_max - psi_min),
+beside V's spread over the observations at that corner (the scale the slopes compare with). With ``--results`` (the
+run's results.json) it also gives the run's curriculum bound at the checkpoint's step and the gradient the
+curriculum takes there, g_u = d/du_t mean_i V(x_i, psi_min + (psi_max - psi_min) * z_i * u_t) with z_i ~ U[0, 1]^d
+(beta 0), on these observations instead of a training batch.
 """
 
 from __future__ import annotations
@@ -67,15 +68,20 @@ def collect_observations(agent, name: str, episodes: int, max_steps: int | None,
     return x[np.linspace(0, len(x) - 1, min(max_obs, len(x))).round().astype(int)]
 
 
-def mean_value(agent, x: np.ndarray, psi: np.ndarray) -> float:
-    """mean_x V(x, psi) for one psi."""
-    total = 0.0
+def value_per_obs(agent, x: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    """V(x, psi) for each observation x and one psi."""
+    out = []
     with torch.no_grad():
         for i in range(0, len(x), BATCH):
             xb = torch.as_tensor(x[i : i + BATCH])
             psib = torch.as_tensor(np.tile(psi, (len(xb), 1)), dtype=torch.float32)
-            total += float(agent.get_value(xb, psib).sum())
-    return total / len(x)
+            out.append(agent.get_value(xb, psib).squeeze(-1).double().numpy())
+    return np.concatenate(out)
+
+
+def mean_value(agent, x: np.ndarray, psi: np.ndarray) -> float:
+    """mean_x V(x, psi) for one psi."""
+    return float(value_per_obs(agent, x, psi).mean())
 
 
 def curriculum_gradient(agent, x: np.ndarray, u_t: np.ndarray, low: np.ndarray, high: np.ndarray, seed: int = 0):
@@ -138,7 +144,11 @@ def main(argv: list[str] | None = None) -> int:
         base[j] = v
     print(f"{cli.checkpoint}: {name}, step {step}, {len(x)} observations of {cli.episodes} E_eval episodes")
     print("others at " + ", ".join(f"{n}={v:g}" for n, v in zip(space.names, base)))
+    spread = value_per_obs(agent, x, base)  # the scale a slope in psi compares with: V's spread over the observations
+    print(f"V over the observations there: mean {spread.mean():.4f}, std {spread.std():.4f}, ", end="")
+    print(f"min {spread.min():.4f}, max {spread.max():.4f}")
     doc = {"checkpoint": str(cli.checkpoint), "env": name, "step": step, "observations": len(x), "others": base.tolist()}
+    doc["V_over_x"] = {k: float(getattr(spread, k)()) for k in ("mean", "std", "min", "max")}
     doc["params"] = {}
     for j, pname in enumerate(space.names):
         us = np.linspace(0.0, 1.0, cli.points)

@@ -1044,6 +1044,7 @@ def test_value_probe_reads_v_along_each_parameter_and_the_curriculums_gradient(t
     assert doc["observations"] == 40 and doc["others"] == [2.0, 0.1, 0.0] and doc["git_commit"] == envs.git_commit()
     f = doc["params"]["f"]
     assert f["u"] == [0.0, 0.5, 1.0] and np.allclose(f["psi"], [2.0, 2.5, 3.0])
+    assert doc["V_over_x"]["min"] <= f["V"][0] <= doc["V_over_x"]["max"] and doc["V_over_x"]["std"] > 0
     assert np.allclose(f["slope_u"], np.diff(f["V"]) / 0.5)
     agent, *_ = load_script(ROOT / "experiments" / "play.py").load_run(str(tiny_checkpoint))
     obs = probe.collect_observations(agent, "walker", 1, 40, 500)
