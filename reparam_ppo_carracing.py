@@ -64,6 +64,8 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """coefficient of the value function"""
     box_coef: float = 0.0
     """coefficient of a penalty on the policy mean beyond the action box by over 2 stds (0: the paper's PPO)"""
+    psi_input: Literal["raw", "unit"] = "raw"
+    """how psi enters the networks: raw (its own units, the paper's) or unit (u = (psi - psi_min) / (psi_max - psi_min))"""
     max_grad_norm: float = 0.5
     """the maximum norm for the gradient clipping"""
     target_kl: Optional[float] = None
@@ -142,7 +144,7 @@ class Agent(nn.Module):
     concatenated, then actor and critic heads. psi is a separate input so that V(x, psi) is differentiable in psi.
     The policy is a diagonal Normal, its samples clipped to the action box by the env step (the paper's PPO)."""
 
-    def __init__(self, obs_space, action_space, bf16=False):
+    def __init__(self, obs_space, action_space, bf16=False, psi_range=None):
         super().__init__()
         self.bf16 = bf16
         h, w, c = obs_space["image"].shape
@@ -166,13 +168,21 @@ class Agent(nn.Module):
         self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
         for k in ("low", "high"):  # the action box, for box_excess (not in the state_dict: not learned)
             self.register_buffer(f"act_{k}", torch.as_tensor(getattr(action_space, k)), persistent=False)
+        # with psi_range = (psi_min, psi_max) the networks see u = (psi - psi_min) / (psi_max - psi_min), else raw psi
+        low, high = (None, None) if psi_range is None else (torch.as_tensor(r, dtype=torch.float32) for r in psi_range)
+        self.register_buffer("psi_low", low, persistent=False)  # not in the state_dict: the range is the run's argument
+        self.register_buffer("psi_width", None if low is None else high - low, persistent=False)
+
+    def psi_in(self, psi):
+        """psi as the networks see it: u in [0, 1] over the curriculum range with a psi_range, else unchanged."""
+        return psi if self.psi_low is None else (psi - self.psi_low) / self.psi_width
 
     def features(self, x, psi):
         """x: uint8 images (N, 96, 96, 3), scaled to [0, 1] here so that the buffer stays uint8. With bf16 the CNN
         runs in bfloat16 (autocast: the CPU's matrix units), its 512 features are cast back to fp32."""
         with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             image = self.cnn(x.permute(0, 3, 1, 2).float() / 255.0)
-        return torch.cat([image.float(), self.psi_mlp(psi)], 1)
+        return torch.cat([image.float(), self.psi_mlp(self.psi_in(psi))], 1)
 
     def get_value(self, x, psi):
         return self.critic(self.features(x, psi))
@@ -458,7 +468,7 @@ def main(args):
     assert isinstance(vec.single_action_space, gym.spaces.Box), "only continuous action space is supported"
     x_space, psi_space = vec.single_observation_space[obs_key], vec.single_observation_space["params"]
 
-    agent = Agent(vec.single_observation_space, vec.single_action_space, bf16=args.bf16).to(device)
+    agent = Agent(vec.single_observation_space, vec.single_action_space, args.bf16, psi_range=envs.psi_range(args)).to(device)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: ~20% faster steps
     curriculum = Curriculum(args)
     models = {"agent": agent, "optimizer": optimizer, "curriculum": curriculum, "vec": vec}  # what last.pt holds

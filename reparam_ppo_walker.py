@@ -64,6 +64,8 @@ class Args(envs.RunArgs):  # with the run's and the evaluation protocol's argume
     """coefficient of the value function"""
     box_coef: float = 0.0
     """coefficient of a penalty on the policy mean beyond the action box by over 2 stds (0: the paper's PPO)"""
+    psi_input: Literal["raw", "unit"] = "raw"
+    """how psi enters the networks: raw (its own units, the paper's) or unit (u = (psi - psi_min) / (psi_max - psi_min))"""
     max_grad_norm: float = 0.5
     """the maximum norm for the gradient clipping"""
     target_kl: Optional[float] = None
@@ -139,7 +141,7 @@ class Agent(nn.Module):
     """MLP actor-critic on concat(x, psi); psi is a separate input so that V(x, psi) is differentiable in psi. The
     policy is a diagonal Normal, its samples clipped to the action box by the env step (the paper's PPO)."""
 
-    def __init__(self, obs_space, action_space):
+    def __init__(self, obs_space, action_space, psi_range=None):
         super().__init__()
         in_dim, act_dim = obs_space["state"].shape[0] + obs_space["params"].shape[0], action_space.shape[0]
         self.critic = nn.Sequential(
@@ -159,12 +161,20 @@ class Agent(nn.Module):
         self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
         for k in ("low", "high"):  # the action box, for box_excess (not in the state_dict: not learned)
             self.register_buffer(f"act_{k}", torch.as_tensor(getattr(action_space, k)), persistent=False)
+        # with psi_range = (psi_min, psi_max) the networks see u = (psi - psi_min) / (psi_max - psi_min), else raw psi
+        low, high = (None, None) if psi_range is None else (torch.as_tensor(r, dtype=torch.float32) for r in psi_range)
+        self.register_buffer("psi_low", low, persistent=False)  # not in the state_dict: the range is the run's argument
+        self.register_buffer("psi_width", None if low is None else high - low, persistent=False)
+
+    def psi_in(self, psi):
+        """psi as the networks see it: u in [0, 1] over the curriculum range with a psi_range, else unchanged."""
+        return psi if self.psi_low is None else (psi - self.psi_low) / self.psi_width
 
     def get_value(self, x, psi):
-        return self.critic(torch.cat([x, psi], 1))
+        return self.critic(torch.cat([x, self.psi_in(psi)], 1))
 
     def get_action_and_value(self, x, psi, action=None):
-        h = torch.cat([x, psi], 1)
+        h = torch.cat([x, self.psi_in(psi)], 1)
         action_mean = self.actor_mean(h)
         # validate_args=False: the argument checks are 40% of a Normal's cost and the scale is exp(.) > 0 anyway
         action_std = self.actor_logstd.expand_as(action_mean).exp()
@@ -179,7 +189,7 @@ class Agent(nn.Module):
 
     def act(self, x, psi):
         """The deterministic policy (mean action) used in evaluation."""
-        return self.actor_mean(torch.cat([x, psi], 1))
+        return self.actor_mean(torch.cat([x, self.psi_in(psi)], 1))
 
 
 # psi = (f, rho, s): psi_min = (2.0, 0.0, 0.0), psi_max = (3.0, 0.2, 0.01), psi_0 = (2.1, 0.02, 0.001) (paper §4.1 and
@@ -444,7 +454,7 @@ def main(args):
     assert isinstance(vec.single_action_space, gym.spaces.Box), "only continuous action space is supported"
     x_space, psi_space = vec.single_observation_space[obs_key], vec.single_observation_space["params"]
 
-    agent = Agent(vec.single_observation_space, vec.single_action_space).to(device)
+    agent = Agent(vec.single_observation_space, vec.single_action_space, psi_range=envs.psi_range(args)).to(device)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # fused: ~20% faster steps
     curriculum = Curriculum(args)
     models = {"agent": agent, "optimizer": optimizer, "curriculum": curriculum, "vec": vec}  # what last.pt holds

@@ -31,7 +31,7 @@ from envs.checkpoints import (
     without_weights,
 )
 from envs.discounted import DiscountedReturn
-from envs.params import ParamSpace, param_space
+from envs.params import ParamSpace, param_space, psi_range
 from envs.protocol import EvaluationStopped, aggregate, eval_set, evaluate, evaluate_agent, iqm, record_gif, test_set
 from envs.replay import EpisodeReplay
 from envs.results import ResultsError, git_commit, read_results, write_results
@@ -52,7 +52,7 @@ if "CarRacingObstacles-v0" not in gym.registry:
 if "BipedalWalkerTerrain-v0" not in gym.registry:
     gym.register(id="BipedalWalkerTerrain-v0", entry_point="envs.walker:BipedalWalkerTerrain", max_episode_steps=1600)
 
-__all__ = ["ENV_IDS", "OBS_KEYS", "BipedalWalkerTerrain", "CarRacingObstacles", "ParamSpace", "param_space"]
+__all__ = ["ENV_IDS", "OBS_KEYS", "BipedalWalkerTerrain", "CarRacingObstacles", "ParamSpace", "param_space", "psi_range"]
 __all__ += ["ResultsError", "aggregate", "eval_set", "evaluate", "git_commit", "iqm", "read_results", "test_set"]
 __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agent", "evaluate_during_training"]
 __all__ += ["record_gif", "resume_args", "EvaluationStopped"]

@@ -10,6 +10,7 @@ import random
 import numpy as np
 
 from envs.base import UsageError, save_atomic
+from envs.params import psi_range
 
 
 def load_checkpoint(path) -> dict:
@@ -140,4 +141,4 @@ def script_agent(script, args, obs_space, action_space):
     if hasattr(script, "make_agent"):
         return script.make_agent(args, obs_space, action_space)
     options = {"bf16": args.bf16} if hasattr(args, "bf16") else {}  # the CarRacing CNN's option
-    return script.Agent(obs_space, action_space, **options)
+    return script.Agent(obs_space, action_space, psi_range=psi_range(args), **options)

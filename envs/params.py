@@ -105,6 +105,21 @@ def param_space(name: str) -> ParamSpace:
         raise ValueError(f"unknown environment {name!r}; expected one of {sorted(_SPACES)}") from None
 
 
+PSI_INPUTS = ("raw", "unit")  # how psi enters a training script's networks (its --psi-input)
+
+
+def psi_range(args) -> tuple[np.ndarray, np.ndarray] | None:
+    """(psi_min, psi_max) of ``args.env`` for an agent that sees u = (psi - psi_min) / (psi_max - psi_min)
+    (``args.psi_input == "unit"``); None where it sees raw psi (``"raw"``, and runs from before the option)."""
+    mode = getattr(args, "psi_input", "raw")
+    if mode not in PSI_INPUTS:
+        raise ValueError(f"--psi-input must be one of {list(PSI_INPUTS)}, got {mode!r}")
+    if mode == "raw":
+        return None
+    space = param_space(args.env)
+    return space.low, space.high
+
+
 class EpisodeParams:
     """Per-episode parameters psi for a gymnasium env (mixin; the class sets ``space``).
 

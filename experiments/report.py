@@ -35,8 +35,9 @@ Several RUNS_DIRs may be given (e.g. ``results/walker results/walker_normalized`
 variant of its method's defaults is a method of its own: ``--bound-rule normalized`` makes ``reparam`` the method
 ``reparam+normalized`` ("Reparam (normalized)"), ``--beta-pull`` adds ``+pull``, and for the CarRacing screen's runs
 the options since retired ``--policy beta`` ``+beta``, ``--policy tanh-mean`` ``+tanhmean``, ``--norm-reward``
-``+normrew``; ``--box-coef`` above 0 adds ``+box``. Such a row sits after its base method's, and
-its "paper" cells are its base method's (the paper's claim about the method). ``--methods`` takes these names too.
+``+normrew``; ``--box-coef`` above 0 adds ``+box``, ``--psi-input unit`` ``+unitpsi``. Such a row sits after its
+base method's, and its "paper" cells are its base method's (the paper's claim about the method). ``--methods``
+takes these names too.
 
 ``--readme README.md`` also writes each table into that file, between the lines ``<!-- report:NAME -->`` and
 ``<!-- /report:NAME -->`` (NAME: a table above, e.g. ``paper_walker``), so a README's table is the report's.
@@ -145,6 +146,7 @@ VARIANTS = {
     "tanhmean": "tanh mean",
     "normrew": "reward scaling",
     "box": "box penalty",
+    "unitpsi": "psi input in [0, 1]",
 }
 
 
@@ -159,6 +161,7 @@ def run_method(r: dict) -> str:
     suffix += {"beta": "+beta", "tanh-mean": "+tanhmean"}.get(args.get("policy"), "")
     suffix += "+normrew" * bool(args.get("norm_reward"))
     suffix += "+box" * bool(args.get("box_coef"))
+    suffix += "+unitpsi" * (args.get("psi_input") == "unit")
     return canonical_method(r["method"]) + suffix
 
 

@@ -106,6 +106,16 @@ def test_args_take_the_envs_defaults(bl, name, env):
         m.Args(env="mars")  # Args built in Python: tyro would reject it on the command line
 
 
+@pytest.mark.parametrize("env", ENVS)
+def test_psi_input_unit_gives_make_agent_the_curriculum_range(bl, env):
+    m, sp = bl["random_sampling"], envs.param_space(env)
+    e = envs.CarRacingObstacles() if env == "carracing" else envs.BipedalWalkerTerrain()
+    assert m.make_agent(m.Args(env=env), e.observation_space, e.action_space).psi_low is None  # the default: raw psi
+    agent = m.make_agent(m.Args(env=env, psi_input="unit"), e.observation_space, e.action_space)
+    corners = torch.as_tensor(np.stack([sp.low, sp.high]), dtype=torch.float32)
+    np.testing.assert_allclose(agent.psi_in(corners), [[0.0] * sp.dim, [1.0] * sp.dim])
+
+
 # -- Vanilla, Random, Manual ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("env", ENVS)
 def test_vanilla_trains_on_the_default_only(bl, env):

@@ -38,8 +38,9 @@ FEEDBACK_LINES = (
     'loop["episode_x0"] = episode_x0  # SPRL: the first observation of each env\'s running episode',
 )
 BASELINE_AGENT = "agent = make_agent(args, vec.single_observation_space, vec.single_action_space).to(device)"
-REPARAM_AGENT = re.compile(  # the walker's Agent takes the spaces only, CarRacing's also bf16
-    r"agent = Agent\(vec\.single_observation_space, vec\.single_action_space(, [^()]+)?\)\.to\(device\)"
+REPARAM_AGENT = re.compile(  # the walker's Agent takes the spaces and psi's input range, CarRacing's also bf16
+    r"agent = Agent\(vec\.single_observation_space, vec\.single_action_space(, args\.bf16)?, "
+    r"psi_range=envs\.psi_range\(args\)\)\.to\(device\)"
 )
 REPARAM = {"walker": REFERENCE, "carracing": ROOT / "reparam_ppo_carracing.py"}  # env -> its Reparam script
 AGENTS = {"MLPAgent": "walker", "CNNAgent": "carracing"}  # a baseline's agent class -> the env whose Agent it copies
@@ -47,7 +48,7 @@ AGENTS = {"MLPAgent": "walker", "CNNAgent": "carracing"}  # a baseline's agent c
 SHARED_FIELDS = (
     *("exp_name", "seed", "total_timesteps", "num_envs", "num_steps", "gamma", "gae_lambda"),
     *("num_minibatches", "update_epochs", "norm_adv", "clip_coef", "clip_vloss", "ent_coef", "vf_coef"),
-    *("box_coef", "max_grad_norm", "target_kl", "batch_size", "num_iterations"),
+    *("box_coef", "psi_input", "max_grad_norm", "target_kl", "batch_size", "num_iterations"),
 )  # and the fields of envs.RunArgs (the run directory, resuming, the evaluation protocol), which every Args inherits
 RUN_ARGS = ROOT / "envs" / "training.py"
 SAME_DEFAULT_FIELDS = ("max_episode_steps",)  # same annotation and default; the docstring names the env's time limit

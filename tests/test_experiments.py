@@ -55,6 +55,8 @@ def test_a_run_with_a_variant_of_its_methods_defaults_is_a_method_of_its_own():
     assert report.run_method({"method": "vanilla", "args": {"box_coef": 1.0}}) == "vanilla+box"
     assert report.run_method({"method": "vanilla", "args": {"box_coef": 0.0}}) == "vanilla"
     assert report.label("reparam-m+normalized+box") == "Reparam-M (normalized, box penalty)"
+    assert report.run_method({"method": "random", "args": {"psi_input": "unit"}}) == "random+unitpsi"
+    assert report.run_method({"method": "random", "args": {"psi_input": "raw"}}) == "random"
     assert report.run_method({"method": "vanilla", "args": {"bound_rule": "paper", "policy": "gaussian"}}) == "vanilla"
 
 

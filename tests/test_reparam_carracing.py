@@ -62,6 +62,18 @@ def test_value_gradient_in_psi_is_finite_and_nonzero(rc):
     assert torch.isfinite(g).all() and (g.abs() > 0).all()
 
 
+def test_unit_psi_input_is_the_raw_cnn_shown_u(rc):
+    """--psi-input unit on the CNN: the psi MLP sees u = (psi - psi_min) / (psi_max - psi_min), the image is as before."""
+    raw, env = make_agent(rc)
+    unit = rc.Agent(env.observation_space, env.action_space, psi_range=envs.psi_range(rc.Args(psi_input="unit")))
+    unit.load_state_dict(raw.state_dict())
+    obs, _ = env.reset(seed=2)
+    x, psi = torch.as_tensor(np.stack([obs["image"]] * 3)), torch.tensor([[0.31, 0.05], [0.51, 0.09], [0.71, 0.13]])
+    u = torch.tensor([[0.0, 0.0], [0.5, 0.5], [1.0, 1.0]])
+    torch.testing.assert_close(unit.get_value(x, psi), raw.get_value(x, u))
+    torch.testing.assert_close(unit.act(x, psi), raw.act(x, u))
+
+
 def test_defaults_are_the_stable_ppo_and_the_normalized_rule(rc):
     args = rc.Args()  # lr 1e-4 annealed and the normalized rule (lr 0.01 of each range, ratios 1:1)
     assert (args.learning_rate, args.anneal_lr, args.bound_rule) == (1e-4, True, "normalized")

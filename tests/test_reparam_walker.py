@@ -239,6 +239,31 @@ def test_agent_value_is_differentiable_in_psi(rp):
     assert torch.isfinite(g).all() and g.abs().sum() > 0
 
 
+def test_unit_psi_input_is_the_raw_agent_shown_u(rp):
+    """--psi-input unit: weight for weight, the agent is the raw one shown u = (psi - psi_min) / (psi_max - psi_min),
+    and V's gradient in psi is its gradient in u over the width; the range is not in the state_dict."""
+    space = envs.param_space("walker")
+    low, high = torch.as_tensor(space.low, dtype=torch.float32), torch.as_tensor(space.high, dtype=torch.float32)
+    raw, env = walker_agent(rp), envs.BipedalWalkerTerrain()
+    unit = rp.Agent(env.observation_space, env.action_space, psi_range=envs.psi_range(rp.Args(psi_input="unit")))
+    unit.load_state_dict(raw.state_dict())
+    assert unit.state_dict().keys() == raw.state_dict().keys()
+    x = torch.randn(8, 24)
+    psi = (low + torch.rand(8, 3, generator=torch.Generator().manual_seed(0)) * (high - low)).requires_grad_(True)
+    u = ((psi - low) / (high - low)).detach().requires_grad_(True)
+    torch.testing.assert_close(unit.act(x, psi), raw.act(x, u))
+    action = torch.zeros(8, 4)
+    for a, b in zip(unit.get_action_and_value(x, psi, action)[1:4], raw.get_action_and_value(x, u, action)[1:4]):
+        torch.testing.assert_close(a, b)
+    (g_psi,) = torch.autograd.grad(unit.get_value(x, psi).sum(), psi)
+    (g_u,) = torch.autograd.grad(raw.get_value(x, u).sum(), u)
+    torch.testing.assert_close(g_psi, g_u / (high - low))
+    assert not torch.allclose(unit.get_value(x, psi), raw.get_value(x, psi))  # raw psi is not u: the option acts
+    assert envs.psi_range(rp.Args()) is None  # the default: raw psi, the paper's
+    with pytest.raises(ValueError, match=r"--psi-input must be one of \['raw', 'unit'\], got 'z'"):
+        envs.psi_range(rp.Args(psi_input="z"))
+
+
 def test_box_penalty_pulls_the_mean_back_into_the_box(rp):
     """--box-coef: the squared distance of the mean beyond the action box by more than 2 stds, 0 nearer; with the
     coefficient on, the update moves such a mean towards the box, where the paper's loss (coefficient 0) leaves it
@@ -278,6 +303,7 @@ def test_box_penalty_pulls_the_mean_back_into_the_box(rp):
         pytest.param([], "reparam", marks=SHARED),  # the shared smoke run
         (["--beta", "1.0", "--capture-video"], "reparam-m"),
         (["--bidirectional", "--async-envs", "--box-coef", "0.5"], "reparam-a"),  # the penalty runs end to end
+        (["--psi-input", "unit"], "reparam"),
     ],
 )
 def test_smoke(tmp_path, extra, method, request):
@@ -287,6 +313,9 @@ def test_smoke(tmp_path, extra, method, request):
     results = check_run(run_dir, "walker", method, [1000, 2000], 2)
     assert results["args"]["beta"] == (1.0 if "--beta" in extra else 0.0)
     assert results["args"]["box_coef"] == (0.5 if "--box-coef" in extra else 0.0)
+    assert results["args"]["psi_input"] == ("unit" if "--psi-input" in extra else "raw")
+    agent = load_script(ROOT / "experiments" / "play.py").load_run(str(run_dir / "best.pt"))[0]
+    assert (agent.psi_low is not None) == ("--psi-input" in extra)  # a checkpoint rebuilds the agent its run trained
     gifs = sorted((run_dir / "videos").glob("*.gif"))
     if "--capture-video" in extra:
         from PIL import Image
