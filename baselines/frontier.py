@@ -193,7 +193,7 @@ class MLPAgent(nn.Module):
         for k in ("low", "high"):  # the action box, for box_excess (not in the state_dict: not learned)
             self.register_buffer(f"act_{k}", torch.as_tensor(getattr(action_space, k)), persistent=False)
         # with psi_range = (psi_min, psi_max) the networks see u = (psi - psi_min) / (psi_max - psi_min), else raw psi
-        low, high = (None, None) if psi_range is None else (torch.as_tensor(r, dtype=torch.float32) for r in psi_range)
+        low, high = (None, None) if psi_range is None else (torch.tensor(r, dtype=torch.float32) for r in psi_range)
         self.register_buffer("psi_low", low, persistent=False)  # not in the state_dict: the range is the run's argument
         self.register_buffer("psi_width", None if low is None else high - low, persistent=False)
 
@@ -253,7 +253,7 @@ class CNNAgent(nn.Module):
         for k in ("low", "high"):  # the action box, for box_excess (not in the state_dict: not learned)
             self.register_buffer(f"act_{k}", torch.as_tensor(getattr(action_space, k)), persistent=False)
         # with psi_range = (psi_min, psi_max) the networks see u = (psi - psi_min) / (psi_max - psi_min), else raw psi
-        low, high = (None, None) if psi_range is None else (torch.as_tensor(r, dtype=torch.float32) for r in psi_range)
+        low, high = (None, None) if psi_range is None else (torch.tensor(r, dtype=torch.float32) for r in psi_range)
         self.register_buffer("psi_low", low, persistent=False)  # not in the state_dict: the range is the run's argument
         self.register_buffer("psi_width", None if low is None else high - low, persistent=False)
 

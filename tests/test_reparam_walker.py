@@ -243,7 +243,7 @@ def test_unit_psi_input_is_the_raw_agent_shown_u(rp):
     """--psi-input unit: weight for weight, the agent is the raw one shown u = (psi - psi_min) / (psi_max - psi_min),
     and V's gradient in psi is its gradient in u over the width; the range is not in the state_dict."""
     space = envs.param_space("walker")
-    low, high = torch.as_tensor(space.low, dtype=torch.float32), torch.as_tensor(space.high, dtype=torch.float32)
+    low, high = torch.tensor(space.low, dtype=torch.float32), torch.tensor(space.high, dtype=torch.float32)
     raw, env = walker_agent(rp), envs.BipedalWalkerTerrain()
     unit = rp.Agent(env.observation_space, env.action_space, psi_range=envs.psi_range(rp.Args(psi_input="unit")))
     unit.load_state_dict(raw.state_dict())
