@@ -31,7 +31,7 @@ RETIRED_AFTER = "ca36158"
 # options added since, each with the behaviour a run had before the option existed: a checkpoint saved without one
 # resumes with that value, not with today's default (the bound rule became normalized, on the walker and then on
 # CarRacing, after runs had trained under the paper's)
-ADDED_OPTIONS = {"bound_rule": "paper", "beta_pull": False, "box_coef": 0.0}
+ADDED_OPTIONS = {"bound_rule": "paper", "beta_pull": False, "box_coef": 0.0, "psi_input": "raw"}
 
 
 def current_args(saved: dict, what: str) -> dict:

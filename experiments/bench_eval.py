@@ -55,18 +55,24 @@ def main(argv: list[str] | None = None) -> None:
     spec = importlib.util.spec_from_file_location("script", Path(cli.root) / SCRIPTS[cli.env])
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
-    args = script.Args()
+    args, ckpt = script.Args(), None
+    if cli.checkpoint:
+        try:
+            ckpt = envs.load_checkpoint(cli.checkpoint)
+            saved = envs.current_args(ckpt.get("args", {}), cli.checkpoint)  # a retired option's weights: another policy
+        except (envs.UsageError, KeyError, AttributeError, RuntimeError) as e:  # unreadable, foreign
+            parser.error(f"--checkpoint {cli.checkpoint}: {type(e).__name__}: {e}")
+        if hasattr(args, "psi_input"):  # the agent maps psi as its run did (same weights, another input otherwise)
+            args.psi_input = saved.get("psi_input", "raw")
     torch.set_num_threads(cli.torch_threads or args.torch_threads)
     env = gym.make(envs.ENV_IDS[cli.env])
     torch.manual_seed(0)
     agent = envs.script_agent(script, args, env.observation_space, env.action_space).eval()
     env.close()
-    if cli.checkpoint:
+    if ckpt is not None:
         try:
-            ckpt = envs.load_checkpoint(cli.checkpoint)
-            envs.current_args(ckpt.get("args", {}), cli.checkpoint)  # a retired option's weights could load as another policy
             agent.load_state_dict(ckpt["agent"])
-        except (envs.UsageError, KeyError, AttributeError, RuntimeError) as e:  # unreadable, foreign, another agent's
+        except (KeyError, AttributeError, RuntimeError, TypeError) as e:  # foreign, another agent's
             parser.error(f"--checkpoint {cli.checkpoint}: {type(e).__name__}: {e}")
     policy = envs.protocol.agent_policy(agent, cli.env)
     inference = [0.0]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -94,20 +95,34 @@ def curriculum_gradient(agent, x: np.ndarray, u_t: np.ndarray, low: np.ndarray, 
     return g.numpy().astype(float)
 
 
-def bound_at(results_path: str, name: str, step: int, space) -> np.ndarray | None:
-    """The run's curriculum upper bound psi_t at the last curriculum record at or before ``step`` (None for a
-    method without one)."""
+def bound_at(results_path: str, name: str, ckpt: dict, space) -> np.ndarray | None:
+    """The run's curriculum upper bound psi_t at the last curriculum record at or before the checkpoint's step (None
+    for a method without one); the results must be the checkpoint's run's (env, script, seed)."""
     try:
         r = envs.read_results(results_path)
-    except (envs.ResultsError, OSError) as e:
-        raise envs.UsageError(f"--results: {e}") from None
+    except (envs.ResultsError, OSError, ValueError) as e:  # ValueError: not text or not JSON
+        raise envs.UsageError(f"--results {results_path}: {e}") from None
     if r["env"] != name:
         raise envs.UsageError(f"--results {results_path}: a {r['env']} run, the checkpoint is {name}'s")
+    for key in ("exp_name", "seed"):
+        if r["args"].get(key) != ckpt["args"].get(key):
+            raise envs.UsageError(
+                f"--results {results_path}: {key} {r['args'].get(key)!r}, the checkpoint's is {ckpt['args'].get(key)!r}"
+            )
+    step = int(ckpt.get("global_step", 0))
     records = [rec for s, rec in r["curriculum_curve"] if s <= step]
     keys = [f"upper_{n}" for n in space.names]
     if not records or not all(k in records[-1] for k in keys):
         return None
     return np.array([records[-1][k] for k in keys])
+
+
+def writable(path: str) -> bool:
+    """Whether ``path`` can be created: its nearest existing ancestor is a directory this process may write to."""
+    folder = Path(path).resolve().parent
+    while not folder.exists():
+        folder = folder.parent
+    return folder.is_dir() and os.access(folder, os.W_OK)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,12 +144,14 @@ def main(argv: list[str] | None = None) -> int:
             raise envs.UsageError(f"--episodes must be in [1, 10] (E_eval has 10 pairs), got {cli.episodes}")
         if cli.max_obs < 1:
             raise envs.UsageError(f"--max-obs must be >= 1, got {cli.max_obs}")
+        if cli.out and not writable(cli.out):  # before the minutes of work, not after
+            raise envs.UsageError(f"--out {cli.out}: cannot write there")
         agent, name, _, _, ckpt = load_run(cli.checkpoint)
         space = envs.param_space(name)
         at = parse_at(cli.at, space)
         step = int(ckpt.get("global_step", 0))
-        bound = bound_at(cli.results, name, step, space) if cli.results else None
-    except envs.UsageError as e:
+        bound = bound_at(cli.results, name, ckpt, space) if cli.results else None
+    except (envs.UsageError, ValueError) as e:  # ValueError: a checkpoint with an unknown --psi-input
         print(f"value_probe.py: error: {e}", file=sys.stderr)
         return 2
     low, high = space.low.astype(float), space.high.astype(float)
@@ -164,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         for k, u in enumerate(us):
             slope = f"{slopes[k]:+10.4g}" if k < len(slopes) else ""
             print(f"  {u:5.3f}  {low[j] + u * (high[j] - low[j]):10.5g}  {values[k]:10.4f}  {slope}")
+    if cli.results and bound is None:
+        print(f"\n{cli.results}: no curriculum bound at or before step {step} (a method without one)")
     if bound is not None:
         u_t = (bound - low) / (high - low)
         g = curriculum_gradient(agent, x, u_t, low, high)

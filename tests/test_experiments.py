@@ -936,7 +936,7 @@ def test_update_probe_prints_and_refuses_bad_input(tiny_checkpoint, capsys):
 
 
 # -- bench_eval ---------------------------------------------------------------------------------------------------
-def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint, capsys):
+def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint, tmp_path, capsys, monkeypatch):
     flags = ["--env", "walker", "--repeats", "2", "--checkpoint", str(tiny_checkpoint), "--episodes", "3"]
     flags += ["--num-envs", "2", "--layouts", "1", "2"]
     out = run_python([ROOT / "experiments" / "bench_eval.py", *flags]).stdout
@@ -958,6 +958,18 @@ def test_bench_eval_times_each_layout_on_the_same_records(tiny_checkpoint, capsy
         torch.set_num_threads(threads)  # bench_eval sets the script's before some of its checks
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and needle in err.splitlines()[-1], err
+
+    # a checkpoint trained with --psi-input unit is rebuilt as its run built it: the same weights, another input
+    unit = tmp_path / "unit.pt"
+    ckpt = envs.load_checkpoint(tiny_checkpoint)
+    envs.save_atomic({**ckpt, "args": {**ckpt["args"], "psi_input": "unit"}}, unit)
+    built, script_agent = [], envs.script_agent
+    monkeypatch.setattr(envs, "script_agent", lambda *a: built.append(script_agent(*a)) or built[-1])
+    for path in (tiny_checkpoint, unit):
+        bench, threads = load_script(ROOT / "experiments" / "bench_eval.py"), torch.get_num_threads()
+        bench.main(["--env", "walker", "--checkpoint", str(path), "--episodes", "1", "--num-envs", "1", "--layouts", "1"])
+        torch.set_num_threads(threads)
+    assert [agent.psi_low is None for agent in built] == [True, False]
 
 
 # -- psi_probe ----------------------------------------------------------------------------------------------------
@@ -1018,7 +1030,7 @@ def test_psi_probe_shows_the_policy_a_clipped_psi_and_leaves_the_env_alone(tiny_
 
 
 # -- value_probe --------------------------------------------------------------------------------------------------
-def test_value_probe_reads_v_along_each_parameter_and_the_curriculums_gradient(tiny_checkpoint, tmp_path, capsys):
+def test_value_probe_reads_v_along_each_parameter_and_the_curriculums_gradient(tiny_checkpoint, tmp_path, capsys, monkeypatch):
     probe = load_script(ROOT / "experiments" / "value_probe.py")
     space = envs.param_space("walker")
     low, high = space.low.astype(float), space.high.astype(float)
@@ -1028,9 +1040,10 @@ def test_value_probe_reads_v_along_each_parameter_and_the_curriculums_gradient(t
         def get_value(self, x, psi):
             return (psi @ w + x[:, 0]).unsqueeze(-1)
 
-    x = np.arange(6, dtype=np.float32).reshape(3, 2)
+    x = np.array([[0.0, 1.0], [1.0, 0.0], [8.0, 5.0]], dtype=np.float32)  # first features 0, 1, 8: mean 3, median 1
     psi = np.array([2.5, 0.1, 0.005])
-    assert probe.mean_value(Linear(), x, psi) == pytest.approx(float(psi @ w.numpy()) + 2.0, rel=1e-6)
+    monkeypatch.setattr(probe, "BATCH", 2)  # two batches: the mean is over all of them
+    assert probe.mean_value(Linear(), x, psi) == pytest.approx(float(psi @ w.numpy()) + 3.0, rel=1e-6)
     u_t = np.array([0.5, 0.25, 1.0])
     z = np.random.default_rng(0).random((3, 3))  # the probe's own draw for 3 observations
     expected = z.mean(0) * (high - low) * w.numpy()  # d/du mean_i (low + width z_i u) . w
@@ -1047,6 +1060,8 @@ def test_value_probe_reads_v_along_each_parameter_and_the_curriculums_gradient(t
     f = doc["params"]["f"]
     assert f["u"] == [0.0, 0.5, 1.0] and np.allclose(f["psi"], [2.0, 2.5, 3.0])
     assert doc["V_over_x"]["min"] <= f["V"][0] <= doc["V_over_x"]["max"] and doc["V_over_x"]["std"] > 0
+    for name in ("f", "rho", "s"):  # every sweep starts from the same held psi: one parameter's grid does not leak
+        assert doc["params"][name]["V"][0 if name != "rho" else 1] == pytest.approx(doc["V_over_x"]["mean"], abs=1e-9)
     assert np.allclose(f["slope_u"], np.diff(f["V"]) / 0.5)
     agent, *_ = load_script(ROOT / "experiments" / "play.py").load_run(str(tiny_checkpoint))
     obs = probe.collect_observations(agent, "walker", 1, 40, 500)
@@ -1081,6 +1096,8 @@ def test_value_probe_reads_v_along_each_parameter_and_the_curriculums_gradient(t
         (["--points", "1"], "--points must be >= 2"),
         (["--episodes", "11"], "--episodes must be in [1, 10]"),
         (["--max-obs", "0"], "--max-obs must be >= 1"),
+        (["--out", str(tiny_checkpoint / "x.json")], "cannot write there"),  # under a file
+        (["--results", str(tiny_checkpoint)], "--results"),  # not JSON
     ):
         assert probe.main([str(tiny_checkpoint), *extra]) == 2
         err = capsys.readouterr().err
@@ -1090,6 +1107,9 @@ def test_value_probe_reads_v_along_each_parameter_and_the_curriculums_gradient(t
     other.write_text(results.read_text().replace('"env": "walker"', '"env": "carracing"'))
     assert probe.main([str(tiny_checkpoint), "--results", str(other)]) == 2
     assert "a carracing run, the checkpoint is walker's" in capsys.readouterr().err
+    other.write_text(results.read_text().replace('"seed": 1,', '"seed": 7,', 1))
+    assert probe.main([str(tiny_checkpoint), "--results", str(other)]) == 2
+    assert "seed 7, the checkpoint's is 1" in capsys.readouterr().err
 
 
 def test_sweep_status_reads_the_run_directories(tmp_path, capsys):
