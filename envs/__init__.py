@@ -27,6 +27,7 @@ from envs.checkpoints import (
     restore_checkpoint,
     resume_args,
     save_checkpoint,
+    saved_args,
     script_agent,
     without_weights,
 )
@@ -58,5 +59,6 @@ __all__ += ["write_results", "DiscountedReturn", "EpisodeReplay", "evaluate_agen
 __all__ += ["record_gif", "resume_args", "EvaluationStopped"]
 __all__ += ["current_args", "only_the_test_left", "without_weights"]
 __all__ += ["checkpoint_note", "load_checkpoint", "restore_checkpoint", "save_atomic", "save_checkpoint", "script_agent"]
+__all__ += ["saved_args"]
 __all__ += ["PhaseTimer", "Run", "RunArgs", "UsageError", "check_args"]
 __all__ += ["leave_signals_to_parent", "machine", "note_machine", "run_script"]

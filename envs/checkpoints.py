@@ -46,6 +46,14 @@ def current_args(saved: dict, what: str) -> dict:
     return {k: v for k, v in saved.items() if k not in RETIRED_OPTIONS}
 
 
+def saved_args(saved: dict, what: str, fields) -> dict:
+    """A checkpoint's arguments as this version reads them: each option of ``fields`` added after the run was saved
+    at the value the run had before it existed (:data:`ADDED_OPTIONS`), then the run's saved values
+    (:func:`current_args`, which refuses a retired option the run used)."""
+    before = {k: v for k, v in ADDED_OPTIONS.items() if k in fields}  # for a checkpoint older than the option
+    return {**before, **current_args(saved, what)}
+
+
 def resume_args(args, args_class):
     """A resumed run (``args.resume``) continues in its own directory with its saved arguments, and with
     ``--total-timesteps`` where given (the run is extended or shortened); a new run gets the paper's 1M steps
@@ -65,8 +73,7 @@ def resume_args(args, args_class):
         if args.total_timesteps is not None:
             overrides["total_timesteps"] = args.total_timesteps
         fields = {f.name for f in dataclasses.fields(args_class)}
-        before = {k: v for k, v in ADDED_OPTIONS.items() if k in fields}  # for a checkpoint older than the option
-        args = args_class(**{**before, **current_args(ckpt["args"], args.resume), **overrides})
+        args = args_class(**{**saved_args(ckpt["args"], args.resume, fields), **overrides})
         if ckpt.get("test_only") and not only_the_test_left({**ckpt, "args": dataclasses.asdict(args)}):
             raise UsageError(
                 f"{args.resume} holds no weights (a test-only checkpoint): it can run its run's final test, "

@@ -59,11 +59,13 @@ def main(argv: list[str] | None = None) -> None:
     if cli.checkpoint:
         try:
             ckpt = envs.load_checkpoint(cli.checkpoint)
-            saved = envs.current_args(ckpt.get("args", {}), cli.checkpoint)  # a retired option's weights: another policy
+            # a retired option's weights would be another policy; psi_input as the run had it (the same weights on
+            # another input otherwise)
+            saved = envs.saved_args(ckpt.get("args", {}), cli.checkpoint, script.Args.__dataclass_fields__)
         except (envs.UsageError, KeyError, AttributeError, RuntimeError) as e:  # unreadable, foreign
             parser.error(f"--checkpoint {cli.checkpoint}: {type(e).__name__}: {e}")
-        if hasattr(args, "psi_input"):  # the agent maps psi as its run did (same weights, another input otherwise)
-            args.psi_input = saved.get("psi_input", "raw")
+        if "psi_input" in saved:
+            args.psi_input = saved["psi_input"]
     torch.set_num_threads(cli.torch_threads or args.torch_threads)
     env = gym.make(envs.ENV_IDS[cli.env])
     torch.manual_seed(0)

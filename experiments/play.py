@@ -68,8 +68,8 @@ def load_run(path: str):
     if name not in envs.ENV_IDS:
         raise envs.UsageError(f"{path}: unknown environment {saved.get('env_id')!r}")
     module = load_script(saved.get("exp_name", ""))
-    before = {**envs.checkpoints.ADDED_OPTIONS, **envs.current_args(saved, path)}  # an option newer than the run: as it ran
-    fields = {k: v for k, v in before.items() if k in module.Args.__dataclass_fields__}
+    known = module.Args.__dataclass_fields__
+    fields = {k: v for k, v in envs.saved_args(saved, path, known).items() if k in known}
     if "env" in module.Args.__dataclass_fields__:
         fields["env"] = name
     args = module.Args(**fields)
