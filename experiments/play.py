@@ -70,7 +70,7 @@ def load_run(path: str):
     module = load_script(saved.get("exp_name", ""))
     known = module.Args.__dataclass_fields__
     fields = {k: v for k, v in envs.saved_args(saved, path, known).items() if k in known}
-    if "env" in module.Args.__dataclass_fields__:
+    if "env" in known:
         fields["env"] = name
     args = module.Args(**fields)
     env = gym.make(envs.ENV_IDS[name])
