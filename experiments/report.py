@@ -37,7 +37,9 @@ variant of its method's defaults is a method of its own: ``--bound-rule normaliz
 the options since retired ``--policy beta`` ``+beta``, ``--policy tanh-mean`` ``+tanhmean``, ``--norm-reward``
 ``+normrew``; ``--box-coef`` above 0 adds ``+box``, ``--psi-input unit`` ``+unitpsi``. Such a row sits after its
 base method's, and its "paper" cells are its base method's (the paper's claim about the method). ``--methods``
-takes these names too.
+takes these names too. In ``paired_<env>`` a row is paired with the Vanilla and Random that share its options
+(``+box``, ``+unitpsi``, ...; a bound rule is the curriculum's own), so ``reparam-m+normalized+box+unitpsi`` meets
+``vanilla+box+unitpsi``; where the report has no such reference its cell is empty.
 
 ``--readme README.md`` also writes each table into that file, between the lines ``<!-- report:NAME -->`` and
 ``<!-- /report:NAME -->`` (NAME: a table above, e.g. ``paper_walker``), so a README's table is the report's.
@@ -485,18 +487,30 @@ def paired_comparison(env: str, m: str, ref: str, found: dict, seeds: list, n_bo
     return {"seeds": both, "diff": diff, "low": low, "high": high, "wins": wins}
 
 
+# variants only a curriculum has (a bound rule): Vanilla and Random have no bound to move
+CURRICULUM_VARIANTS = ("normalized", "pull")
+
+
+def matching_reference(method: str, ref: str) -> str:
+    """``ref`` with the variants of ``method`` that every method can take (``reparam-m+normalized+box+unitpsi``,
+    ``vanilla`` -> ``vanilla+box+unitpsi``), so that a paired difference is the curriculum's and not an option's."""
+    return "+".join([ref, *(v for v in method.split("+")[1:] if v not in CURRICULUM_VARIANTS)])
+
+
 def paired_comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, boot_seed: int) -> dict:
-    """``{reference: {method: {seeds, diff, low, high, wins}}}``: every method against Vanilla and Random on the
-    seeds both ran (at least three), by ``paired_comparison``."""
+    """``{reference: {method: {seeds, diff, low, high, wins}}}``: every method against Vanilla and Random with the
+    same options (``matching_reference``; none where the report lacks it; its name under ``reference`` where it has
+    options) on the seeds both ran (at least three), by ``paired_comparison``."""
     out = {}
     for ref in ("vanilla", "random"):
-        if ref not in methods:
+        if not any(base_method(m) == ref for m in methods):
             continue
         out[ref] = {}
         for m in methods:
-            c = None if m == ref else paired_comparison(env, m, ref, found, seeds, n_boot, boot_seed, "paired")
+            r = matching_reference(m, ref)
+            c = None if r == m or r not in methods else paired_comparison(env, m, r, found, seeds, n_boot, boot_seed, "paired")
             if c is not None:
-                out[ref][m] = c
+                out[ref][m] = c if r == ref else {"reference": r, **c}
     return out
 
 
@@ -805,6 +819,13 @@ def paired_table(env: str, s: dict, n_boot: int, boot_seed: int):
         "row's mean test return is the higher. With five to ten seeds the interval is rough; a CI that holds 0 "
         f"does not separate the two. {episodes_note(s)}."
     )
+    matched = sorted({c["reference"] for cs in s["paired"].values() for c in cs.values() if "reference" in c})
+    if matched:
+        caption += (
+            " A row with options every method can take is paired with the reference that has the same options ("
+            + ", ".join(label(r) for r in matched)
+            + "), so that Δ is the curriculum's and not an option's."
+        )
     header = ["method"]
     for ref in refs:
         header += [f"Δ vs {label(ref)}, same seeds [95% CI]", "ahead"]

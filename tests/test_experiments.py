@@ -492,6 +492,34 @@ def test_report_paired_table_uses_the_seeds_both_ran(tmp_path):
     assert cells[1:3] == ["—", "—"] and cells[3].startswith("+4 [") and cells[4] == "3/3"
 
 
+def test_report_pairs_a_method_with_the_reference_that_has_its_options(tmp_path):
+    """Reparam (normalized, box penalty, psi in [0, 1]) is paired with Vanilla with the same two options (shift 3
+    below it), not with plain Vanilla (shift 50 below); the bound rule is Reparam's own and is not asked of Vanilla.
+    Plain Reparam still pairs with plain Vanilla, and a row whose options no reference has gets no cell."""
+    options = {"bound_rule": "normalized", "box_coef": 1.0, "psi_input": "unit"}
+    for seed in (1, 2, 3):
+        write_run(tmp_path / "runs" / "a", "reparam", seed, 10.0 * seed, 60.0, **options)
+        write_run(
+            tmp_path / "runs" / "b", "vanilla", seed, 10.0 * seed - 3.0, 60.0, upper=False, box_coef=1.0, psi_input="unit"
+        )
+        write_run(tmp_path / "runs" / "c", "vanilla", seed, 10.0 * seed - 50.0, 60.0, upper=False)
+        write_run(tmp_path / "runs" / "d", "reparam", seed, 10.0 * seed - 40.0, 60.0)
+        write_run(tmp_path / "runs" / "e", "reparam", seed, 10.0 * seed - 20.0, 60.0, box_coef=1.0)
+    assert report.matching_reference("reparam-m+normalized+pull+box+unitpsi", "vanilla") == "vanilla+box+unitpsi"
+    s = run_report(tmp_path / "runs", tmp_path / "out", "--no-figures")["envs"]["walker"]
+    c = s["paired"]["vanilla"]["reparam+normalized+box+unitpsi"]
+    assert c["reference"] == "vanilla+box+unitpsi" and c["diff"] == pytest.approx(3.0) and c["wins"] == 3
+    plain = s["paired"]["vanilla"]["reparam"]
+    assert "reference" not in plain and plain["diff"] == pytest.approx(10.0)
+    assert "reparam+box" not in s["paired"]["vanilla"] and "vanilla+box+unitpsi" not in s["paired"]["vanilla"]
+    assert "random" not in s["paired"]
+    text = (tmp_path / "out" / "paired_walker.md").read_text()
+    assert "paired with the reference that has the same options (Vanilla (box penalty, psi input in [0, 1]))" in text
+    cells = md_row(tmp_path / "out" / "paired_walker.md", "Reparam (normalized, box penalty, psi input in [0, 1])")
+    assert cells[1].startswith("+3 [") and cells[2] == "3/3"
+    assert md_row(tmp_path / "out" / "paired_walker.md", "Reparam (box penalty)")[1:] == ["—", "—"]
+
+
 def test_report_selection_table(synthetic, tmp_path):
     # best.pt chosen at the middle evaluation: its E_eval score is that evaluation's, the last one is the final's
     run = {"eval_curve": [[10_000, 5.0, 1.0], [20_000, 90.0, 1.0], [30_000, 40.0, 1.0]], "best_step": 20_000}
