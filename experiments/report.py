@@ -21,8 +21,9 @@ Reads every ``results.json`` below RUNS_DIR (recursively, with ``envs.read_resul
   the mean of the per-seed differences with a paired bootstrap CI, and on how many seeds the method was ahead
   (the seed's own luck, shared by both methods of a seed, drops out of the difference);
 * ``variants_<env>.md`` / ``.tex`` (only where a report holds a variant and the method it varies, e.g.
-  ``reparam+normalized`` and ``reparam``): each variant against that method on the seeds both ran, paired as above,
-  so what one option changes is read seed by seed;
+  ``reparam+normalized`` and ``reparam``; else the nearest method it varies by its last options, e.g.
+  ``reparam-m+normalized+box+unitpsi`` and ``reparam-m+normalized``): each variant against that method on the seeds
+  both ran, paired as above, so what the options change is read seed by seed;
 * ``iqm_ci_<env>.md`` / ``.tex`` / ``.png``: the IQM of each method with a 95% stratified-bootstrap confidence
   interval (seeds resampled, then the episodes within each seed);
 * ``eval_curves_<env>.png``: E_eval return during training: every method's mean over seeds, smoothed (paper figure
@@ -519,13 +520,22 @@ def parent_method(method: str) -> str | None:
     return method.rsplit("+", 1)[0] if "+" in method else None
 
 
+def nearest_parent(method: str, methods) -> str | None:
+    """The method in ``methods`` that ``method`` varies by the fewest last options (``reparam-m+normalized+box+unitpsi``
+    -> ``reparam-m+normalized+box``, else ``reparam-m+normalized``, else ``reparam-m``); None if there is none."""
+    parent = parent_method(method)
+    while parent is not None and parent not in methods:
+        parent = parent_method(parent)
+    return parent
+
+
 def variant_comparisons(env: str, methods: list, found: dict, seeds: list, n_boot: int, boot_seed: int) -> dict:
-    """``{variant: {parent, seeds, diff, low, high, wins}}``: each variant against the method it varies (both in
-    ``methods``) on the seeds both ran (at least three), by ``paired_comparison``."""
+    """``{variant: {parent, seeds, diff, low, high, wins}}``: each variant against the method it varies
+    (``nearest_parent``) on the seeds both ran (at least three), by ``paired_comparison``."""
     out = {}
     for m in methods:
-        parent = parent_method(m)
-        c = paired_comparison(env, m, parent, found, seeds, n_boot, boot_seed, "variant") if parent in methods else None
+        parent = nearest_parent(m, methods)
+        c = None if parent is None else paired_comparison(env, m, parent, found, seeds, n_boot, boot_seed, "variant")
         if c is not None:
             out[m] = {"parent": parent, **c}
     return out
@@ -851,6 +861,8 @@ def variants_table(env: str, s: dict, n_boot: int, boot_seed: int):
         "seeds resampled together for both, then the episodes within each seed). Ahead: on how many of those seeds "
         f"the variant's mean test return is the higher. A CI that holds 0 does not separate the two. {episodes_note(s)}."
     )
+    if any(parent_method(m) != c["parent"] for m, c in s["variants"].items()):
+        caption += " Where the method it varies by one option is not in the report: the nearest one, by its last options."
     header = ["variant", "against", "seeds", "Δ, same seeds [95% CI]", "ahead"]
     rows = []
     for m, c in s["variants"].items():
@@ -909,13 +921,13 @@ def _moving_average(y: np.ndarray, k: int) -> np.ndarray:
 
 
 def line_styles(methods: list) -> dict:
-    """``{method: (colour index, line style)}`` of the curves: a variant after the method it varies (by its last
-    option) takes that method's colour, each variant of one colour its own dash; every other method the next
+    """``{method: (colour index, line style)}`` of the curves: a variant after the method it varies
+    (``nearest_parent``) takes that method's colour, each variant of one colour its own dash; every other method the next
     colour, solid (so a report without variants keeps the colours it had)."""
     style, k, shared = {}, 0, {}
     for m in methods:
-        parent = parent_method(m)
-        if parent in style:
+        parent = nearest_parent(m, style)
+        if parent is not None:
             colour = style[parent][0]
             shared[colour] = shared.get(colour, 0) + 1
             style[m] = (colour, ("--", ":", "-.")[(shared[colour] - 1) % 3])

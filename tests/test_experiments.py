@@ -518,6 +518,15 @@ def test_report_pairs_a_method_with_the_reference_that_has_its_options(tmp_path)
     cells = md_row(tmp_path / "out" / "paired_walker.md", "Reparam (normalized, box penalty, psi input in [0, 1])")
     assert cells[1].startswith("+3 [") and cells[2] == "3/3"
     assert md_row(tmp_path / "out" / "paired_walker.md", "Reparam (box penalty)")[1:] == ["—", "—"]
+    # the variants table: with neither Reparam (normalized, box penalty) nor Reparam (normalized) in the report,
+    # the three-option variant is read against plain Reparam (shift 40 below), and the caption says so
+    assert report.nearest_parent("reparam+box+unitpsi", ["reparam", "reparam+box"]) == "reparam+box"
+    assert report.nearest_parent("reparam+box+unitpsi", ["reparam"]) == "reparam"
+    assert report.nearest_parent("reparam", ["reparam"]) is None
+    v = s["variants"]["reparam+normalized+box+unitpsi"]
+    assert v["parent"] == "reparam" and v["diff"] == pytest.approx(40.0) and v["wins"] == 3
+    assert s["variants"]["reparam+box"]["parent"] == "reparam" and s["variants"]["reparam+box"]["diff"] == pytest.approx(20.0)
+    assert "the nearest one, by its last options" in (tmp_path / "out" / "variants_walker.md").read_text()
 
 
 def test_report_selection_table(synthetic, tmp_path):
